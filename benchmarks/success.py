@@ -19,6 +19,7 @@ episode runs to ``EVAL_MAX_STEPS`` (less once policies succeed, as an episode st
 collecting the four demo sets ~10 min. Raise ``UPDATES`` for stronger policies at a proportional cost.
 
     OMP_NUM_THREADS=1 python benchmarks/success.py            # the grid; writes docs/results.md + PNG
+    python benchmarks/success.py --workers 2                  # two cells at a time (one core each)
     python benchmarks/success.py --report-only                # tables from the finished cells only
     python benchmarks/success.py --smoke                      # tiny end-to-end check in a temp folder
 """
@@ -26,6 +27,7 @@ collecting the four demo sets ~10 min. Raise ``UPDATES`` for stronger policies a
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import csv
 import datetime
 import json
@@ -54,6 +56,9 @@ EVAL_EPISODES = 20
 # slower than that counts as failing. The task configs' caps (150, 300, 300, 500) would double the cost.
 EVAL_MAX_STEPS = {"lift": 80, "stack": 160, "door": 180, "can": 280}
 EVAL_VIDEOS = 1
+# Pinned here rather than read from the preset, so that a preset change cannot split a resumed grid
+# into two budgets. The deformation warm-up keeps the preset's share of a run (500 of 1200 updates).
+PINNED = ["optim.lr=1e-4", "preset.batch_size=16", "preset.world_model.warmup_steps=250"]
 
 # The paper's component ablation (its Table 5) on one task: the DP4 encoder (points + voxels + state)
 # throughout, the world-model terms switched on one group at a time. "+dynamics" is the full DP4 cell.
@@ -88,12 +93,22 @@ class Settings:
     eval_every: int
     eval_episodes: int
     eval_max_steps: dict[str, int]
+    pinned: tuple[str, ...] = ()
     extra: tuple[str, ...] = ()
     preset: str = "cpu"
 
 
 GRID = Settings(
-    TASKS, METHODS, SEEDS, tuple(ABLATION), NUM_DEMOS, UPDATES, EVAL_EVERY, EVAL_EPISODES, EVAL_MAX_STEPS
+    TASKS,
+    METHODS,
+    SEEDS,
+    tuple(ABLATION),
+    NUM_DEMOS,
+    UPDATES,
+    EVAL_EVERY,
+    EVAL_EPISODES,
+    EVAL_MAX_STEPS,
+    pinned=tuple(PINNED),
 )
 SMOKE = Settings(
     SMOKE_TASKS,
@@ -155,6 +170,7 @@ def make_cells(settings: Settings, root: Path) -> tuple[list[Cell], dict[str, li
             f"preset.eval_episodes={settings.eval_episodes}",
             f"eval.max_steps={settings.eval_max_steps[task]}",
             f"eval.videos={EVAL_VIDEOS}",
+            *settings.pinned,
             *settings.extra,
             *row,
         ]
@@ -202,6 +218,19 @@ def run_cell(cell: Cell) -> float:
             f"{cell.run_dir.name}: the recipe ended without {cell.final_checkpoint}; see {log_path}"
         )
     return seconds
+
+
+def collect_demos(cells: list[Cell]) -> None:
+    """Collects each task's demo set once, the recipe's own way, before cells of that task run at once."""
+    from hydra import compose, initialize_config_dir
+
+    sys.path.insert(0, str(RECIPE.parent))
+    from utils import make_dataset
+
+    first_of_task = {cell.task: cell for cell in reversed(cells)}
+    with initialize_config_dir(config_dir=str(RECIPE.parent / "config"), version_base=None):
+        for cell in first_of_task.values():
+            make_dataset(compose(config_name="config", overrides=cell.overrides))
 
 
 def cell_seconds(cell: Cell) -> float:
@@ -319,8 +348,15 @@ def write_report(
         "- final = the last evaluation; top-5 mean = the mean of the five best evaluations of a run (the "
         "paper's metric; of all of them when a run has fewer); mean +- sample std over the finished seeds",
     ]
-    if settings.extra:
-        lines.append(f"- extra overrides: `{' '.join(settings.extra)}`")
+    overrides = settings.pinned + settings.extra
+    if overrides:
+        lines.append(f"- overrides of every cell: `{' '.join(overrides)}`")
+    missing = [c for c in cells if not c.finished]
+    if missing:
+        lines.append(
+            f"- **incomplete**: {len(missing)} of {len(cells)} cells have not finished; the tables hold the "
+            "finished ones (see the seeds-done column), and a rerun of the grid continues with the rest"
+        )
     for task in settings.tasks:
         rows = [
             summary_row(m, [c for c in grid if c.task == task and c.method == m]) for m in settings.methods
@@ -351,6 +387,9 @@ def main() -> None:
     parser.add_argument(
         "--report-only", action="store_true", help="write the report from finished cells only"
     )
+    parser.add_argument(
+        "--workers", type=int, default=1, help="cells run at once (one core each; default 1)"
+    )
     args = parser.parse_args()
     settings = SMOKE if args.smoke else GRID
     root = args.root or (
@@ -362,14 +401,20 @@ def main() -> None:
     grid, ablation = make_cells(settings, root)
     cells = all_cells(grid, ablation)
     started = time.perf_counter()
-    todo = [c for c in cells if not c.finished]
+    # Seed by seed (stable: grid cells before ablation cells), so a partial grid holds whole seeds.
+    todo = sorted((c for c in cells if not c.finished), key=lambda c: c.seed)
     print(f"[success] {len(cells)} cells in {root}: {len(cells) - len(todo)} finished, {len(todo)} to run")
     if not args.report_only:
-        for i, cell in enumerate(todo, 1):
-            print(f"[success] {i}/{len(todo)} {cell.run_dir.relative_to(root)} ...", flush=True)
-            seconds = run_cell(cell)
-            rates = cell.success_rates()
-            print(f"[success]   {seconds / 60:.1f} min; success by update {rates}", flush=True)
+        if args.workers > 1:
+            collect_demos(todo)
+        # Each cell is its own one-thread process: threads here only wait on them.
+        with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:
+            for cell, seconds in zip(todo, pool.map(run_cell, todo), strict=True):
+                rates = cell.success_rates()
+                print(
+                    f"[success] {cell.run_dir.relative_to(root)}: {seconds / 60:.1f} min; success by update {rates}",
+                    flush=True,
+                )
     plot_curves(settings, grid, plot)
     write_report(settings, grid, ablation, out, plot, args.smoke, time.perf_counter() - started)
     print(out.read_text())

@@ -18,6 +18,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torch import nn
 from torchrl.data import ReplayBuffer
 from torchrl.envs import Compose, EnvBase, ExcludeTransform, ParallelEnv, Transform, TransformedEnv
+from torchrl.envs.utils import step_mdp
 
 from dp4rl import keys
 from dp4rl.data import DemoDataset, collect_demos, load_demo_buffer, workspace_bounds
@@ -255,11 +256,12 @@ def evaluate(
     """
     actor = make_env_actor(policy)
     seeds = range(seed, seed + episodes)
+    # Only what is scored and filmed: an episode's voxel grids alone are gigabytes at the paper's sizes.
+    kept = [keys.ACTION, keys.RGB, (keys.NEXT, keys.RGB), (keys.NEXT, keys.SUCCESS)]
     if isinstance(env, ParallelEnv):
-        kept = [keys.ACTION, keys.RGB, (keys.NEXT, keys.RGB), (keys.NEXT, keys.SUCCESS)]
         rollouts = parallel_rollouts(env, actor, policy.actor, seeds, max_steps=cfg.eval.max_steps, keys=kept)
     else:
-        rollouts = (rollout_episode(env, actor, policy.actor, s, cfg.eval.max_steps) for s in seeds)
+        rollouts = (rollout_episode(env, actor, policy.actor, s, cfg.eval.max_steps, kept) for s in seeds)
     successes, clips = [], []
     for episode, rollout in enumerate(rollouts):
         successes.append(bool(rollout["next", keys.SUCCESS].any()))
@@ -271,15 +273,32 @@ def evaluate(
 
 
 def rollout_episode(
-    env: EnvBase, actor: TensorDictModuleBase, sampler: DiffusionActor, seed: int, max_steps: int
+    env: EnvBase,
+    actor: TensorDictModuleBase,
+    sampler: DiffusionActor,
+    seed: int,
+    max_steps: int,
+    kept: list | None = None,
 ) -> TensorDictBase:
-    """One episode: the env and ``sampler.generator`` (the actor's noise) seeded ``seed``; ``[T]`` steps."""
+    """One episode: the env and ``sampler.generator`` (the actor's noise) seeded ``seed``; ``[T]`` steps.
+
+    The steps of ``env.rollout(max_steps, actor, break_when_any_done=True)``, each restricted to ``kept``
+    as it is taken (``None`` keeps every entry, every observation included).
+    """
     env.set_seed(seed)
     sampler.generator = torch.Generator(device=env.device).manual_seed(seed)
+    steps = []
     try:
-        return env.rollout(max_steps, actor, break_when_any_done=True)
+        tensordict = env.reset()
+        for _ in range(max_steps):
+            tensordict = env.step(actor(tensordict))
+            steps.append(tensordict.select(*kept).clone() if kept is not None else tensordict.clone())
+            if bool(tensordict.get((keys.NEXT, keys.DONE)).any()):
+                break
+            tensordict = step_mdp(tensordict, keep_other=True, exclude_action=False)
     finally:
         sampler.generator = None
+    return torch.stack(steps)
 
 
 def save_video(path: Path, frames: np.ndarray, fps: int = 20) -> Path:

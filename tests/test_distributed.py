@@ -154,7 +154,20 @@ def test_parallel_evaluation_gives_the_serial_episodes(data_root):
     seeds = [cfg.eval.seed + i for i in range(3)]
     env = make_eval_env(cfg, policy, bounds, device)
     serial = [rollout_episode(env, actor, policy.actor, seed, cfg.eval.max_steps) for seed in seeds]
+    # The serial loop is env.rollout's, and keeping fewer keys changes none of them.
+    env.set_seed(seeds[0])
+    policy.actor.generator = torch.Generator().manual_seed(seeds[0])
+    reference = env.rollout(cfg.eval.max_steps, actor, break_when_any_done=True)
+    policy.actor.generator = None
+    kept = [keys.ACTION, (keys.NEXT, keys.SUCCESS)]
+    slim = rollout_episode(env, actor, policy.actor, seeds[0], cfg.eval.max_steps, kept)
     env.close()
+    assert set(reference.keys(True, True)) == set(serial[0].keys(True, True))
+    for key in reference.keys(True, True):
+        assert torch.equal(reference[key], serial[0][key]), key
+    assert set(slim.keys(True, True)) == set(kept)
+    for key in kept:
+        assert torch.equal(slim[key], serial[0][key]), key
     cfg.eval.workers = 2
     workers = make_eval_env(cfg, policy, bounds, device)
     parallel = list(parallel_rollouts(workers, actor, policy.actor, seeds, max_steps=cfg.eval.max_steps))
