@@ -42,8 +42,13 @@ def measure(down_dims, *, cond_dim, action_dim, horizon, batch, repeats, train):
     params = sum(p.numel() for p in actor.parameters()) / 1e6
     cond = torch.randn(1, cond_dim)
     generator = torch.Generator().manual_seed(0)
-    latency = median_ms(lambda: actor.sample(cond, generator=generator), repeats=repeats)
-    latency_cpu = median_ms(lambda: actor.sample(cond, generator=generator), repeats=repeats, clock=time.process_time)
+
+    def act():
+        with torch.inference_mode():  # as the recipe's evaluation runs the policy
+            actor.sample(cond, generator=generator)
+
+    latency = median_ms(act, repeats=repeats)
+    latency_cpu = median_ms(act, repeats=repeats, clock=time.process_time)
     step = float("nan")
     if train:
         loss_fn = ActionDiffusionLoss(actor)

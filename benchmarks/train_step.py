@@ -62,7 +62,7 @@ def measure(encoder: str, overrides: list[str], repeats: int) -> tuple[float, fl
     policy.actor.generator = torch.Generator().manual_seed(0)
 
     def act():
-        with torch.no_grad():
+        with torch.inference_mode():  # as the recipe's evaluation runs the policy
             policy.actor(policy.encoder(observation.copy()))
 
     latency_ms = median_ms(act, repeats=repeats)

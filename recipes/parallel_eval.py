@@ -52,7 +52,7 @@ class _Episode:
     steps: list[TensorDictBase] = field(default_factory=list)
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def parallel_rollouts(
     env: ParallelEnv,
     policy: TensorDictModuleBase,
