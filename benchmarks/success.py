@@ -75,7 +75,7 @@ ABLATION = {
 # --smoke: the pipeline end to end with the `tiny` preset (recipes/config/preset/tiny.yaml).
 SMOKE_TASKS, SMOKE_METHODS, SMOKE_SEEDS, SMOKE_ABLATION = (
     ("lift",),
-    ("dp3", "dp4"),
+    ("dp", "dp3", "dp4"),
     (0,),
     ("base", "+dynamics"),
 )
@@ -401,24 +401,34 @@ def main() -> None:
     grid, ablation = make_cells(settings, root)
     cells = all_cells(grid, ablation)
     started = time.perf_counter()
+    failed: list[str] = []
     # Seed by seed (stable: grid cells before ablation cells), so a partial grid holds whole seeds.
     todo = sorted((c for c in cells if not c.finished), key=lambda c: c.seed)
     print(f"[success] {len(cells)} cells in {root}: {len(cells) - len(todo)} finished, {len(todo)} to run")
     if not args.report_only:
         if args.workers > 1:
             collect_demos(todo)
-        # Each cell is its own one-thread process: threads here only wait on them.
+        # Each cell is its own one-thread process: threads here only wait on them. A failed cell is
+        # reported at once and the others go on; the report then lists it as not finished.
         with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:
-            for cell, seconds in zip(todo, pool.map(run_cell, todo), strict=True):
+            futures = {pool.submit(run_cell, cell): cell for cell in todo}
+            for future in concurrent.futures.as_completed(futures):
+                cell = futures[future]
+                name = cell.run_dir.relative_to(root)
+                try:
+                    seconds = future.result()
+                except RuntimeError as error:
+                    failed.append(str(name))
+                    print(f"[success] FAILED {error}", flush=True)
+                    continue
                 rates = cell.success_rates()
-                print(
-                    f"[success] {cell.run_dir.relative_to(root)}: {seconds / 60:.1f} min; success by update {rates}",
-                    flush=True,
-                )
+                print(f"[success] {name}: {seconds / 60:.1f} min; success by update {rates}", flush=True)
     plot_curves(settings, grid, plot)
     write_report(settings, grid, ablation, out, plot, args.smoke, time.perf_counter() - started)
     print(out.read_text())
     print(f"[success] wrote {out} and {plot}")
+    if failed:
+        sys.exit(f"[success] {len(failed)} cell(s) failed: {', '.join(failed)} (see their recipe.log)")
 
 
 if __name__ == "__main__":

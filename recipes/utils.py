@@ -223,7 +223,7 @@ def make_task_env(cfg: DictConfig, needed: tuple, bounds, device: torch.device) 
     transforms = point_transforms(cfg, bounds, set(needed))
     if transforms:
         transforms.append(ExcludeTransform(keys.POINTS, keys.COLORS, keys.POINT_MASK))
-    transforms.append(make_env_transform(cfg.n_obs_steps, {key: EVENT_DIMS[key] for key in needed}))
+    history = make_env_transform(cfg.n_obs_steps, {key: EVENT_DIMS[key] for key in needed})
     # The seed also fixes the model build (Lift draws its cube size then), so evaluations compare.
     env = RobosuiteEnv(
         cfg.task.env_name,
@@ -232,7 +232,8 @@ def make_task_env(cfg: DictConfig, needed: tuple, bounds, device: torch.device) 
         seed=cfg.eval.seed,
         device=device,
     )
-    return TransformedEnv(env, Compose(*transforms))
+    # torchrl 0.14 cannot reset a Compose whose first transform is itself a Compose (IndexError).
+    return TransformedEnv(env, Compose(*transforms, history) if transforms else history)
 
 
 def make_env_actor(policy: Policy) -> TensorDictModuleBase:

@@ -1,0 +1,58 @@
+"""Every registered encoder through the recipe's own builders: one training update, then an evaluation
+episode in the task env with the observation transforms and frame history that encoder needs."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+sys.path.insert(0, str(ROOT / "tests"))
+
+from test_distributed import build, objective, tiny_config, update  # noqa: E402
+from utils import evaluate, make_buffer, make_dataset, make_eval_env, task_bounds  # noqa: E402
+
+from dp4rl import keys  # noqa: E402
+from dp4rl.modules.encoders import ENCODERS  # noqa: E402
+
+MAX_STEPS = 6
+
+
+@pytest.fixture(scope="module")
+def demo_roots(tmp_path_factory) -> dict[bool, object]:
+    """One tiny demo set per stored point-cloud layout (xyz, or xyz + rgb for ``dp3_rgb``)."""
+    roots = {}
+    for colors in (False, True):
+        roots[colors] = tmp_path_factory.mktemp("demos") / f"lift-colors{int(colors)}"
+        make_dataset(tiny_config(roots[colors], f"encoder={'dp3_rgb' if colors else 'dp3'}"))
+    return roots
+
+
+@pytest.mark.parametrize("encoder", sorted(ENCODERS))
+def test_encoder_trains_and_evaluates_through_the_recipe(encoder, demo_roots):
+    colors = encoder == "dp3_rgb"
+    cfg = tiny_config(demo_roots[colors], f"encoder={encoder}", f"eval.max_steps={MAX_STEPS}")
+    dataset, policy, loss_fn, optimizer, scheduler = build(cfg)
+    buffer = make_buffer(cfg, dataset, loss_fn, task_bounds(cfg), torch.Generator().manual_seed(0))
+    before = {name: p.detach().clone() for name, p in policy.modules().named_parameters()}
+    losses = loss_fn(buffer.sample())
+    assert (keys.LOSS_3D in losses.keys()) == bool(cfg.encoder.world_model)
+    grads = update(cfg, loss_fn, optimizer, scheduler, objective(losses))
+    assert any(name.startswith("encoder.") for name in grads)
+    changed = [n for n, p in policy.modules().named_parameters() if not torch.equal(p.detach(), before[n])]
+    assert any(name.startswith("encoder.") for name in changed) and any(n.startswith("actor.") for n in changed)
+
+    env = make_eval_env(cfg, policy, task_bounds(cfg), torch.device("cpu"))
+    try:
+        rate, clips = evaluate(cfg, env, policy, seed=cfg.eval.seed, episodes=1, videos=1)
+    finally:
+        env.close()
+    assert rate in (0.0, 1.0)
+    (clip,) = clips
+    size = cfg.preset.image_size
+    # The reset frame, then one frame per step; an untrained policy runs to the step cap.
+    assert clip.shape == (MAX_STEPS + 1, size, size, 3) and clip.dtype.name == "uint8"

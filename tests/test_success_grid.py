@@ -1,0 +1,28 @@
+"""``benchmarks/success.py --smoke``: the grid's pipeline end to end (tiny sizes, two cells at a time)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_smoke_grid_runs_every_method_and_writes_the_report(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    command = [sys.executable, str(ROOT / "benchmarks" / "success.py"), "--smoke", "--workers", "2"]
+    result = subprocess.run(
+        [*command, "--root", str(tmp_path)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=900
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    report = (tmp_path / "results.md").read_text()
+    for method in ("dp", "dp3", "dp4"):
+        assert re.search(rf"^\| {method} \| \d+\.\d \| \d+\.\d \| 1/1 \|$", report, re.MULTILINE), method
+    assert "| base |" in report and "| +dynamics |" in report and "incomplete" not in report
+    assert (tmp_path / "results_success.png").stat().st_size > 0
+    # Finished cells are not rerun.
+    again = subprocess.run([*command, "--root", str(tmp_path)], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert again.returncode == 0 and "4 cells in" in again.stdout and "4 finished, 0 to run" in again.stdout
