@@ -31,6 +31,7 @@ import concurrent.futures
 import csv
 import datetime
 import json
+import math
 import os
 import platform
 import statistics
@@ -220,17 +221,36 @@ def run_cell(cell: Cell) -> float:
     return seconds
 
 
-def collect_demos(cells: list[Cell]) -> None:
-    """Collects each task's demo set once, the recipe's own way, before cells of that task run at once."""
+def recipe_config(cell: Cell):
+    """The recipe's config for ``cell``, composed as the recipe composes it."""
     from hydra import compose, initialize_config_dir
 
+    with initialize_config_dir(config_dir=str(RECIPE.parent / "config"), version_base=None):
+        return compose(config_name="config", overrides=cell.overrides)
+
+
+def collect_demos(cells: list[Cell]) -> None:
+    """Collects each task's demo set once, the recipe's own way, before cells of that task run at once."""
     sys.path.insert(0, str(RECIPE.parent))
     from utils import make_dataset
 
-    first_of_task = {cell.task: cell for cell in reversed(cells)}
-    with initialize_config_dir(config_dir=str(RECIPE.parent / "config"), version_base=None):
-        for cell in first_of_task.values():
-            make_dataset(compose(config_name="config", overrides=cell.overrides))
+    for cell in {cell.task: cell for cell in reversed(cells)}.values():  # the first cell of each task
+        make_dataset(recipe_config(cell))
+
+
+def world_model_settings(grid: list[Cell]) -> str:
+    """DP4's world-model settings in this grid, read from the composed config of a DP4 cell."""
+    cell = next((c for c in grid if c.method == "dp4"), None)
+    if cell is None:
+        return "no DP4 cells"
+    cfg = recipe_config(cell)
+    wm = cfg.preset.world_model
+    return (
+        f"lambda_3d {cfg.encoder.lambda_3d}, lambda_4d {cfg.encoder.lambda_4d}, deformation frozen for the first "
+        f"{wm.warmup_steps} updates, {wm.num_gaussians} Gaussians per frame, {wm.render_size}x{wm.render_size} "
+        f"renders of {wm.max_frames} frames per batch, workspace pixels only: {wm.workspace_only}, voxel grid "
+        f"{cfg.preset.encoder.voxel_resolution}^3 with a {cfg.preset.encoder.volume_channels}-channel feature volume"
+    )
 
 
 def cell_seconds(cell: Cell) -> float:
@@ -256,6 +276,55 @@ def summary_row(label: str, cells: list[Cell]) -> list[str]:
     finals = [curve[max(curve)] for curve in curves]
     top5 = [top5_mean(list(curve.values())) for curve in curves]
     return [label, mean_std(finals), mean_std(top5), f"{len(done)}/{len(cells)}"]
+
+
+def top5_of_finished(cells: list[Cell]) -> list[float]:
+    return [top5_mean(list(c.success_rates().values())) for c in cells if c.finished]
+
+
+def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
+    """DP4 against DP3 (and DP) per task, computed from the finished cells: never written by hand.
+
+    A difference counts as clear only when it exceeds the sum of the two methods' seed standard deviations
+    (with fewer than two seeds of either, nothing is clear).
+    """
+    lines, wins, clear = [], 0, 0
+    compared = 0
+    for task in settings.tasks:
+        by_method = {
+            m: top5_of_finished([c for c in grid if c.task == task and c.method == m])
+            for m in settings.methods
+        }
+        if not (by_method.get("dp4") and by_method.get("dp3")):
+            continue
+        compared += 1
+        parts = []
+        for other in ("dp3", "dp"):
+            if not by_method.get(other):
+                continue
+            delta = 100 * (statistics.mean(by_method["dp4"]) - statistics.mean(by_method[other]))
+            spread = sum(
+                100 * statistics.stdev(v) if len(v) > 1 else math.inf
+                for v in (by_method["dp4"], by_method[other])
+            )
+            is_clear = abs(delta) > spread
+            parts.append(
+                f"{delta:+.1f} points vs {other}"
+                + (" (clear)" if is_clear else " (within the seeds' spread)")
+            )
+            if other == "dp3":
+                wins += delta > 0
+                clear += is_clear and delta > 0
+        seeds = min(len(by_method["dp4"]), len(by_method["dp3"]))
+        lines.append(f"- {task}: DP4 top-5 mean {', '.join(parts)}; {seeds} seed(s) of each")
+    if not compared:
+        return ["- no task has finished DP3 and DP4 cells yet"]
+    lines.append(
+        f"- **DP4's top-5 mean is above DP3's on {wins} of {compared} task(s), clearly (beyond the seeds' "
+        f"spread) on {clear}.**"
+        + ("" if clear == compared else " Elsewhere this grid does not show DP4 beating DP3.")
+    )
+    return lines
 
 
 def markdown_table(headers: list[str], rows: list[list[str]]) -> str:
@@ -321,6 +390,7 @@ def write_report(
     plot: Path,
     smoke: bool,
     wall: float,
+    workers: int,
 ) -> None:
     cells = all_cells(grid, ablation)
     headers = ["method", "final success (%)", "top-5 mean success (%)", "seeds done"]
@@ -340,11 +410,13 @@ def write_report(
         f"{os.cpu_count()} CPUs, Python {platform.python_version()}; load average at the end: {load}",
         f"- commit: {git_commit()}",
         f"- wall time: {duration(sum(cell_seconds(c) for c in cells))} of recipe runs in total "
-        f"(this invocation: {duration(wall)}); one torch thread per run, cells one after another",
+        f"(this invocation: {duration(wall)}); one torch thread per run; this invocation ran {workers} cell(s) at a time",
         f"- budget per cell: preset `{settings.preset}`, {settings.num_demos} demos per task (one demo set per task, shared "
         f"by every method and seed), updates {settings.updates}, evaluation every {settings.eval_every} "
         f"updates on {settings.eval_episodes} held-out seeded episodes (capped at {settings.eval_max_steps} "
         f"steps), seeds {list(settings.seeds)}",
+        f"- DP4's world model: {world_model_settings(grid)}; these are the paper's lambdas and the preset's "
+        "sizes, not tuned (nothing here is tuned on the evaluation seeds)",
         "- final = the last evaluation; top-5 mean = the mean of the five best evaluations of a run (the "
         "paper's metric; of all of them when a run has fewer); mean +- sample std over the finished seeds",
     ]
@@ -362,7 +434,15 @@ def write_report(
             summary_row(m, [c for c in grid if c.task == task and c.method == m]) for m in settings.methods
         ]
         lines += ["", f"## {task}", "", markdown_table(headers, rows)]
-    lines += ["", f"![success vs updates]({plot.name})", ""]
+    lines += [
+        "",
+        f"![success vs updates]({plot.name})",
+        "",
+        "## DP4 against DP3 and DP",
+        "",
+        *verdict(settings, grid),
+        "",
+    ]
     lines += [
         f"## Component ablation ({ABLATION_TASK}, DP4 encoder)",
         "",
@@ -387,9 +467,7 @@ def main() -> None:
     parser.add_argument(
         "--report-only", action="store_true", help="write the report from finished cells only"
     )
-    parser.add_argument(
-        "--workers", type=int, default=1, help="cells run at once (one core each; default 1)"
-    )
+    parser.add_argument("--workers", type=int, default=1, help="cells run at once (one core each; default 1)")
     args = parser.parse_args()
     settings = SMOKE if args.smoke else GRID
     root = args.root or (
@@ -424,7 +502,7 @@ def main() -> None:
                 rates = cell.success_rates()
                 print(f"[success] {name}: {seconds / 60:.1f} min; success by update {rates}", flush=True)
     plot_curves(settings, grid, plot)
-    write_report(settings, grid, ablation, out, plot, args.smoke, time.perf_counter() - started)
+    write_report(settings, grid, ablation, out, plot, args.smoke, time.perf_counter() - started, args.workers)
     print(out.read_text())
     print(f"[success] wrote {out} and {plot}")
     if failed:

@@ -21,6 +21,7 @@ def test_smoke_grid_runs_every_method_and_writes_the_report(tmp_path):
     report = (tmp_path / "results.md").read_text()
     for method in ("dp", "dp3", "dp4"):
         assert re.search(rf"^\| {method} \| \d+\.\d \| \d+\.\d \| 1/1 \|$", report, re.MULTILINE), method
+    assert "## DP4 against DP3 and DP" in report and "- lift: DP4 top-5 mean" in report
     assert "| base |" in report and "| +dynamics |" in report and "incomplete" not in report
     assert (tmp_path / "results_success.png").stat().st_size > 0
     # Finished cells are not rerun.
