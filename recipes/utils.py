@@ -180,6 +180,7 @@ def make_buffer(
         n_action_steps=cfg.n_action_steps,
         batch_size=cfg.preset.batch_size if batch_size is None else batch_size,
         transforms=transforms,
+        precompute=cfg.preset.precompute_transforms,
         next_frame=loss.uses_world_model,
         generator=generator,
     )

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from tensordict import TensorDict
+from tensordict import MemoryMappedTensor, TensorDict
 from torchrl.data import ReplayBuffer, TensorStorage
 
 from dp4rl.data import (
@@ -318,3 +318,25 @@ def test_training_batch_from_collected_demos(lift_demos):
         assert lift_demos.frames[EPISODE][first] == batch[EPISODE][row]
     with pytest.raises(ValueError, match="n_obs_steps - 1 \\+ n_action_steps <= horizon"):
         load_demo_buffer(lift_demos, horizon=4, n_obs_steps=2, n_action_steps=4)
+
+
+def test_precomputed_transforms_give_the_same_batches(lift_demos):
+    bounds = workspace_bounds("Lift")
+
+    def buffer(precompute: bool):
+        transforms = [DepthToPointCloud(), CropPointCloud(bounds), Voxelize(bounds, resolution=8)]
+        generator = torch.Generator().manual_seed(0)
+        return load_demo_buffer(
+            lift_demos, batch_size=8, transforms=transforms, precompute=precompute, generator=generator
+        )
+
+    plain, precomputed = buffer(False), buffer(True)
+    # The precomputed keys live in memory; the stored frames stay memory-mapped on disk.
+    storage = precomputed.storage._storage
+    assert isinstance(storage[RGB], MemoryMappedTensor) and not isinstance(storage[VOXEL_GRID], MemoryMappedTensor)
+    assert not precomputed._transform[1:]  # nothing left to run at sample time
+    for _ in range(3):
+        expected, batch = plain.sample(), precomputed.sample()
+        assert set(batch.keys(True, True)) == set(expected.keys(True, True))
+        for key in expected.keys(True, True):
+            assert torch.equal(batch[key], expected[key]), key

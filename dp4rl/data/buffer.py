@@ -6,11 +6,13 @@ import os
 from collections.abc import Sequence
 
 import torch
+from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 from torchrl.envs import Compose, Transform
+from tqdm import tqdm
 
 from dp4rl.data.sampler import PaddedWindowSampler
-from dp4rl.data.storage import DemoDataset
+from dp4rl.data.storage import DemoDataset, FrameStorage
 from dp4rl.data.window import SplitWindow
 
 __all__ = ["load_demo_buffer"]
@@ -24,6 +26,7 @@ def load_demo_buffer(
     n_action_steps: int = 3,
     batch_size: int = 32,
     transforms: Sequence[Transform] = (),
+    precompute: bool = False,
     next_frame: bool = True,
     generator: torch.Generator | None = None,
 ) -> ReplayBuffer:
@@ -45,6 +48,12 @@ def load_demo_buffer(
             ``To - 1 + Ta <= H``. Defaults to 3.
         batch_size (int, optional): windows per batch. Defaults to 32.
         transforms (sequence of Transform, optional): sample-time transforms. Defaults to none.
+        precompute (bool, optional): run ``transforms`` once over every stored frame when the buffer
+            is built, and keep what they add in memory, instead of on every sampled window: a sample
+            is then only a gather (as DP3 stores its point clouds). The transforms must work frame by
+            frame, as dp4rl's observation transforms do; a batch is the same either way. Memory is
+            what they add for all frames: ~0.25 MB a frame for 84x84 cropped points and a 16^3 voxel
+            grid (0.4 GB for 40 Lift demos), but 40 MB a frame for a 100^3 grid. Defaults to ``False``.
         next_frame (bool, optional): expose frame ``t0 + To`` under ``"next"``. Defaults to ``True``.
         generator (torch.Generator, optional): makes the window draws reproducible.
 
@@ -73,10 +82,23 @@ def load_demo_buffer(
         sequence_length=max(horizon, n_obs_steps + 1) if next_frame else horizon,
     )
     split = SplitWindow(n_obs_steps, horizon, next_keys=None if next_frame else ())
+    storage = dataset.storage()
+    if precompute and transforms:
+        storage, transforms = FrameStorage(_precompute(dataset.frames, Compose(*transforms))), ()
     return ReplayBuffer(
-        storage=dataset.storage(),
+        storage=storage,
         sampler=sampler,
         batch_size=batch_size,
         transform=Compose(split, *transforms),
         generator=generator,
     )
+
+
+def _precompute(frames: TensorDictBase, transform: Transform, chunk: int = 256) -> TensorDictBase:
+    """``frames`` (left memory-mapped) with what ``transform`` adds to them, computed once, in memory."""
+    stored = set(frames.keys(True, True))
+    added = []
+    for start in tqdm(range(0, len(frames), chunk), desc="precompute transforms", unit="chunk", leave=False):
+        out = transform(frames[start : start + chunk].clone())
+        added.append(out.select(*(key for key in out.keys(True, True) if key not in stored)))
+    return frames.clone(recurse=False).unlock_().update(torch.cat(added))

@@ -7,6 +7,7 @@ batch_size: 16
 num_updates: 1200
 eval_every: 600
 eval_episodes: 20
+precompute_transforms: true  # points and voxel grids once per stored frame (~0.25 MB each), not per sample: -55 ms an update
 lr_warmup_steps: 100
 encoder:                  # keyword arguments of the registry's encoders (dp4rl.modules.encoders)
   voxel_resolution: 16    # the 3D UNet is ~8x slower per halving of the voxel size

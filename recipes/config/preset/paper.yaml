@@ -7,6 +7,7 @@ batch_size: 128
 num_updates: 100000
 eval_every: 5000
 eval_episodes: 50
+precompute_transforms: false  # a 100^3 voxel grid is 40 MB a frame: computed per sample instead of held for every frame
 lr_warmup_steps: 500
 encoder:
   voxel_resolution: 96    # the paper voxelizes at 100; the 3D UNet needs a multiple of 8
