@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["check_tensor"]
+__all__ = ["check_horizon", "check_tensor"]
 
 
 def check_tensor(
@@ -52,3 +52,24 @@ def check_tensor(
             raise TypeError(
                 f"{name!r}: expected dtype {' or '.join(map(str, accepted))}, got {value.dtype}"
             )
+
+
+def check_horizon(horizon: int, n_obs_steps: int, n_action_steps: int, *, where: str) -> None:
+    """Raises ``ValueError`` unless Diffusion Policy's horizon terms fit together.
+
+    The ``n_obs_steps`` observed frames end at chunk step ``To - 1``, where the ``n_action_steps``
+    executed actions start, so ``1 <= To <= H``, ``Ta >= 1`` and ``To - 1 + Ta <= H``.
+
+    Examples:
+        >>> check_horizon(4, 2, 3, where="actor")
+        >>> check_horizon(4, 2, 4, where="actor")
+        Traceback (most recent call last):
+        ...
+        ValueError: actor: need 1 <= n_obs_steps <= horizon, n_action_steps >= 1 and n_obs_steps - 1 + n_action_steps <= horizon; got horizon=4, n_obs_steps=2, n_action_steps=4
+    """
+    if not 1 <= n_obs_steps <= horizon or n_action_steps < 1 or n_obs_steps - 1 + n_action_steps > horizon:
+        raise ValueError(
+            f"{where}: need 1 <= n_obs_steps <= horizon, n_action_steps >= 1 and "
+            f"n_obs_steps - 1 + n_action_steps <= horizon; got horizon={horizon}, "
+            f"n_obs_steps={n_obs_steps}, n_action_steps={n_action_steps}"
+        )

@@ -198,8 +198,10 @@ def test_normalizer_bad_input():
 
 
 def test_actor_config_checks():
-    with pytest.raises(ValueError, match=r"must fit in horizon 4"):
+    with pytest.raises(ValueError, match=r"DiffusionActor: .* got horizon=4, n_obs_steps=2, n_action_steps=4"):
         DiffusionActor(_unet(), horizon=4, n_obs_steps=2, n_action_steps=4)
+    with pytest.raises(ValueError, match=r"DiffusionActor: need 1 <= n_obs_steps <= horizon"):
+        DiffusionActor(_unet(), horizon=4, n_obs_steps=0, n_action_steps=1)
     with pytest.raises(ValueError, match=r"'horizon': horizon 6 must be a multiple of 4"):
         DiffusionActor(_unet(), horizon=6)
     with pytest.raises(ValueError, match=r"num_inference_steps must be in"):

@@ -11,6 +11,7 @@ from torchrl.data import ReplayBuffer
 from torchrl.envs import Compose, Transform
 from tqdm import tqdm
 
+from dp4rl.checks import check_horizon
 from dp4rl.data.sampler import PaddedWindowSampler
 from dp4rl.data.storage import DemoDataset, FrameStorage
 from dp4rl.data.window import SplitWindow
@@ -68,12 +69,7 @@ def load_demo_buffer(
         >>> batch["agent_pos"].shape, batch["action_chunk"].shape
         (torch.Size([8, 2, 9]), torch.Size([8, 4, 7]))
     """
-    if not 1 <= n_obs_steps <= horizon or n_action_steps < 1 or n_obs_steps - 1 + n_action_steps > horizon:
-        raise ValueError(
-            "load_demo_buffer: need 1 <= n_obs_steps <= horizon, n_action_steps >= 1 and "
-            f"n_obs_steps - 1 + n_action_steps <= horizon; got horizon={horizon}, "
-            f"n_obs_steps={n_obs_steps}, n_action_steps={n_action_steps}"
-        )
+    check_horizon(horizon, n_obs_steps, n_action_steps, where="load_demo_buffer")
     dataset = dataset if isinstance(dataset, DemoDataset) else DemoDataset(dataset)
     sampler = PaddedWindowSampler(
         horizon,

@@ -9,7 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from dp4rl.checks import check_tensor
+from dp4rl.checks import check_horizon, check_tensor
 from dp4rl.keys import ACTION, ACTION_CHUNK, CONDITION
 from dp4rl.modules.diffusion.normalizer import Normalizer
 from dp4rl.modules.diffusion.scheduler import NoiseScheduler
@@ -79,15 +79,7 @@ class DiffusionActor(TensorDictModuleBase):
         out_keys: Sequence[NestedKey] | None = None,
     ) -> None:
         super().__init__()
-        if n_obs_steps < 1 or n_action_steps < 1:
-            raise ValueError(
-                f"n_obs_steps and n_action_steps must be >= 1, got {n_obs_steps}, {n_action_steps}"
-            )
-        if n_obs_steps - 1 + n_action_steps > horizon:
-            raise ValueError(
-                f"the executed actions [n_obs_steps - 1, n_obs_steps - 1 + n_action_steps) = "
-                f"[{n_obs_steps - 1}, {n_obs_steps - 1 + n_action_steps}) must fit in horizon {horizon}"
-            )
+        check_horizon(horizon, n_obs_steps, n_action_steps, where="DiffusionActor")
         unet.check_horizon(horizon, name="horizon")
         self.unet = unet
         self.scheduler = NoiseScheduler() if scheduler is None else scheduler
