@@ -475,6 +475,7 @@ def main() -> None:
     )
     out = args.out or (root / "results.md" if args.smoke else REPO / "docs" / "results.md")
     plot = out.with_name(out.stem + "_success.png")
+    out.parent.mkdir(parents=True, exist_ok=True)
 
     grid, ablation = make_cells(settings, root)
     cells = all_cells(grid, ablation)
