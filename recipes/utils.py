@@ -86,7 +86,11 @@ def make_policy(cfg: DictConfig, dataset: DemoDataset, device: torch.device) -> 
     state_normalizer = Normalizer(state_dim).fit(frames[keys.AGENT_POS].float())
     action_normalizer = Normalizer(action_dim).fit(frames[keys.ACTION].float())
     observation_encoder = make_observation_encoder(
-        cfg.encoder.name, n_obs_steps=cfg.n_obs_steps, state_dim=state_dim, **cfg.preset.encoder
+        cfg.encoder.name,
+        n_obs_steps=cfg.n_obs_steps,
+        state_dim=state_dim,
+        point_bounds=task_bounds(cfg),  # the crop box: every point of the cloud lies inside it
+        **cfg.preset.encoder,
     )
     encoder = TensorDictSequential(
         TensorDictModule(state_normalizer, in_keys=[keys.AGENT_POS], out_keys=[keys.AGENT_POS]),

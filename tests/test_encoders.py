@@ -328,3 +328,20 @@ def test_bad_config_and_frame_count_raise():
         encoder(TensorDict({AGENT_POS: torch.zeros(4, 3, STATE_DIM)}, batch_size=[4]))
     with pytest.raises(TypeError, match="lacks"):
         ObservationEncoder([TensorDictModule(nn.Identity(), in_keys=["a"], out_keys=["b"])], n_obs_steps=2)
+
+
+def test_local_point_encoder_normalizes_xyz_over_its_bounds():
+    bounds = ((-0.3, -0.2, 0.8), (0.3, 0.4, 1.3))
+    torch.manual_seed(0)
+    normalized = LocalPointEncoder(point_channels=6, point_bounds=bounds)
+    raw = LocalPointEncoder(point_channels=6)
+    raw.load_state_dict({k: v for k, v in normalized.state_dict().items() if k != "point_bounds"})
+    lo, hi = torch.tensor(bounds)
+    corners = torch.stack((lo, hi, (lo + hi) / 2))
+    assert torch.allclose(normalized.normalize(torch.cat((corners, torch.ones(3, 3)), -1))[:, :3],
+                          torch.tensor([[-1.0] * 3, [1.0] * 3, [0.0] * 3]), atol=1e-6)  # fmt: skip
+    cloud = torch.cat((lo + (hi - lo) * torch.rand(2, 3, 50, 3), torch.rand(2, 3, 50, 3)), -1)
+    expected = torch.cat((2 * (cloud[..., :3] - lo) / (hi - lo) - 1, cloud[..., 3:]), -1)  # colours untouched
+    out = normalized(TensorDict(point_cloud=cloud, batch_size=[2]))["local_feat"]
+    torch.testing.assert_close(out, raw(TensorDict(point_cloud=expected, batch_size=[2]))["local_feat"])
+    assert torch.equal(normalized.state_dict()["point_bounds"], torch.tensor(bounds))
