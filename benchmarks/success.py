@@ -12,11 +12,12 @@ The grid is resumable: a cell whose final checkpoint (``checkpoints/step<UPDATES
 finished and not rerun; an interrupted cell continues from its last checkpoint (``resume=true``).
 Nothing here is tuned on the evaluation seeds.
 
-Budget, estimated from the cpu preset's costs on the 2-core development machine (one thread; a DP4
-update ~0.3-0.6 s, DP3 ~0.15 s, an evaluation env step with its policy share ~35 ms): the 36 grid
-cells and the 12 extra ablation cells train for about 2.5 h; evaluation adds up to about 4 h when every
-episode runs to ``EVAL_MAX_STEPS`` (less once policies succeed, as an episode stops at success), and
-collecting the four demo sets ~10 min. Raise ``UPDATES`` for stronger policies at a proportional cost.
+Budget, measured on the 2-core development machine with two cells at a time (``--workers 2``, one
+thread each, other work on the machine too): a Lift cell takes 5-9 min (DP3 5.2, DP 6.6, DP4 8.9), a
+Stack cell 12-20 min (DP3 12.1, DP 13.9, DP4 19.8); evaluation is most of it for the harder tasks, as
+failing episodes run to ``EVAL_MAX_STEPS``. The whole grid (48 cells) is therefore ~10 h of cell time,
+~5 h of wall time at two workers; the demo sets take ~7 min to collect. Raise ``UPDATES`` for
+stronger policies at a proportional training cost.
 
     OMP_NUM_THREADS=1 python benchmarks/success.py            # the grid; writes docs/results.md + PNG
     python benchmarks/success.py --workers 2                  # two cells at a time (one core each)
