@@ -4,8 +4,9 @@ Builds both from the recipe's own config and ``make_*`` functions on a real Lift
 episodes collected into a temporary folder unless ``--data`` names one), then measures, one thread:
 
 - the training update (sample a batch with its sample-time transforms, ``DP4Loss`` forward, backward,
-  AdamW) for ``encoder=dp3`` (lambdas 0, no world model) and ``encoder=dp4`` at the same batch size;
-  target DP4 / DP3 <= 1.6;
+  AdamW) for ``encoder=dp3`` (lambdas 0, no world model) and ``encoder=dp4`` at the same batch size,
+  DP4 both during the deformation warm-up (``loss_3d`` only) and after it (``loss_4d`` renders a second
+  frame); target DP4 / DP3 <= 1.6;
 - the latency of one action chunk at batch 1 with DDIM 10 (encoder + actor; the world model is not
   part of the policy); target <= 25 ms.
 
@@ -46,8 +47,12 @@ def build(encoder: str, overrides: list[str]):
     return cfg, policy, loss, buffer, optimizer
 
 
-def measure(encoder: str, overrides: list[str], repeats: int) -> tuple[float, float, int]:
+def measure(
+    encoder: str, overrides: list[str], repeats: int, dynamics: bool = False
+) -> tuple[float, float, int]:
     cfg, policy, loss, buffer, optimizer = build(encoder, overrides)
+    if dynamics:  # past the deformation warm-up: loss_4d renders a second frame per sample
+        loss.world_model_loss.step.fill_(loss.world_model_loss.warmup_steps)
 
     def update():
         batch = buffer.sample()
@@ -71,7 +76,9 @@ def measure(encoder: str, overrides: list[str], repeats: int) -> tuple[float, fl
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--data", help="an existing Lift demo dataset (else 2 demos are collected)")
     parser.add_argument("--repeats", type=int, default=10)
@@ -82,13 +89,21 @@ def main() -> None:
     if not args.data:
         overrides.append("data.num_demos=2")
     rows, times = [], {}
-    for encoder in ("dp3", "dp4"):
-        update_ms, latency_ms, params = measure(encoder, overrides, args.repeats)
-        times[encoder] = update_ms
-        rows.append((encoder, f"{params / 1e6:.2f}", f"{update_ms:.0f}", f"{latency_ms:.1f}"))
-    print(f"preset={args.preset}, one thread, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n")
+    for name, encoder, dynamics in (
+        ("dp3", "dp3", False),
+        ("dp4, deformation warm-up (loss_3d)", "dp4", False),
+        ("dp4 (loss_3d + loss_4d)", "dp4", True),
+    ):
+        update_ms, latency_ms, params = measure(encoder, overrides, args.repeats, dynamics)
+        times[name] = update_ms
+        rows.append((name, f"{params / 1e6:.2f}", f"{update_ms:.0f}", f"{latency_ms:.1f}"))
+    print(
+        f"preset={args.preset}, one thread, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n"
+    )
     print_table(("encoder", "params (M)", "train update (ms)", "chunk latency, B=1, DDIM 10 (ms)"), rows)
-    print(f"\nDP4 / DP3 update time: {times['dp4'] / times['dp3']:.2f} (target <= 1.6)")
+    for name in list(times)[1:]:
+        print(f"\n{name} / dp3 update time: {times[name] / times['dp3']:.2f} (target <= 1.6)", end="")
+    print()
 
 
 if __name__ == "__main__":
