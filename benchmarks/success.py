@@ -21,6 +21,7 @@ stronger policies at a proportional training cost.
 
     OMP_NUM_THREADS=1 python benchmarks/success.py            # the grid; writes docs/results.md + PNG
     python benchmarks/success.py --workers 2                  # two cells at a time (one core each)
+    python benchmarks/success.py --cells 'ablation/*seed0'    # a subset of the unfinished cells
     python benchmarks/success.py --report-only                # tables from the finished cells only
     python benchmarks/success.py --smoke                      # tiny end-to-end check in a temp folder
 """
@@ -31,6 +32,7 @@ import argparse
 import concurrent.futures
 import csv
 import datetime
+import fnmatch
 import json
 import math
 import os
@@ -469,6 +471,9 @@ def main() -> None:
         "--report-only", action="store_true", help="write the report from finished cells only"
     )
     parser.add_argument("--workers", type=int, default=1, help="cells run at once (one core each; default 1)")
+    parser.add_argument(
+        "--cells", help="run only the unfinished cells whose folder matches this glob, e.g. 'ablation/*seed0'"
+    )
     args = parser.parse_args()
     settings = SMOKE if args.smoke else GRID
     root = args.root or (
@@ -484,6 +489,8 @@ def main() -> None:
     failed: list[str] = []
     # Seed by seed (stable: grid cells before ablation cells), so a partial grid holds whole seeds.
     todo = sorted((c for c in cells if not c.finished), key=lambda c: c.seed)
+    if args.cells:
+        todo = [c for c in todo if fnmatch.fnmatch(str(c.run_dir.relative_to(root)), args.cells)]
     print(f"[success] {len(cells)} cells in {root}: {len(cells) - len(todo)} finished, {len(todo)} to run")
     if not args.report_only:
         if args.workers > 1:
