@@ -488,10 +488,11 @@ def main() -> None:
     started = time.perf_counter()
     failed: list[str] = []
     # Seed by seed (stable: grid cells before ablation cells), so a partial grid holds whole seeds.
-    todo = sorted((c for c in cells if not c.finished), key=lambda c: c.seed)
-    if args.cells:
-        todo = [c for c in todo if fnmatch.fnmatch(str(c.run_dir.relative_to(root)), args.cells)]
-    print(f"[success] {len(cells)} cells in {root}: {len(cells) - len(todo)} finished, {len(todo)} to run")
+    unfinished = sorted((c for c in cells if not c.finished), key=lambda c: c.seed)
+    todo = [c for c in unfinished if fnmatch.fnmatch(str(c.run_dir.relative_to(root)), args.cells or "*")]
+    print(
+        f"[success] {len(cells)} cells in {root}: {len(cells) - len(unfinished)} finished, {len(todo)} to run now"
+    )
     if not args.report_only:
         if args.workers > 1:
             collect_demos(todo)

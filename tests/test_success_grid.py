@@ -26,4 +26,4 @@ def test_smoke_grid_runs_every_method_and_writes_the_report(tmp_path):
     assert (tmp_path / "results_success.png").stat().st_size > 0
     # Finished cells are not rerun.
     again = subprocess.run([*command, "--root", str(tmp_path)], capture_output=True, text=True, env=env, cwd=ROOT)
-    assert again.returncode == 0 and "4 cells in" in again.stdout and "4 finished, 0 to run" in again.stdout
+    assert again.returncode == 0 and "4 cells in" in again.stdout and "4 finished, 0 to run now" in again.stdout
