@@ -311,10 +311,10 @@ def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
                 for v in (by_method["dp4"], by_method[other])
             )
             is_clear = abs(delta) > spread
-            parts.append(
-                f"{delta:+.1f} points vs {other}"
-                + (" (clear)" if is_clear else " (within the seeds' spread)")
-            )
+            note = "clear" if is_clear else "within the seeds' spread"
+            if math.isinf(spread):
+                note = "one seed: no spread to judge by"
+            parts.append(f"{delta:+.1f} points vs {other} ({note})")
             if other == "dp3":
                 wins += delta > 0
                 clear += is_clear and delta > 0
@@ -420,6 +420,8 @@ def write_report(
         f"steps), seeds {list(settings.seeds)}",
         f"- DP4's world model: {world_model_settings(grid)}; these are the paper's lambdas and the preset's "
         "sizes, not tuned (nothing here is tuned on the evaluation seeds)",
+        f"- one evaluation of {settings.eval_episodes} episodes has a binomial standard error of up to "
+        f"{50 / math.sqrt(settings.eval_episodes):.0f} points, so single-seed differences of that size are noise",
         "- final = the last evaluation; top-5 mean = the mean of the five best evaluations of a run (the "
         "paper's metric; of all of them when a run has fewer); mean +- sample std over the finished seeds",
     ]
