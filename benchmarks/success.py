@@ -413,7 +413,7 @@ def write_report(
         f"{os.cpu_count()} CPUs, Python {platform.python_version()}; load average at the end: {load}",
         f"- commit: {git_commit()}",
         f"- wall time: {duration(sum(cell_seconds(c) for c in cells))} of recipe runs in total "
-        f"(this invocation: {duration(wall)}); one torch thread per run; this invocation ran {workers} cell(s) at a time",
+        f"(this invocation: {duration(wall)}, {workers} cell(s) at a time); one torch thread per run",
         f"- budget per cell: preset `{settings.preset}`, {settings.num_demos} demos per task (one demo set per task, shared "
         f"by every method and seed), updates {settings.updates}, evaluation every {settings.eval_every} "
         f"updates on {settings.eval_episodes} held-out seeded episodes (capped at {settings.eval_max_steps} "
@@ -514,7 +514,16 @@ def main() -> None:
                 rates = cell.success_rates()
                 print(f"[success] {name}: {seconds / 60:.1f} min; success by update {rates}", flush=True)
     plot_curves(settings, grid, plot)
-    write_report(settings, grid, ablation, out, plot, args.smoke, time.perf_counter() - started, args.workers)
+    write_report(
+        settings,
+        grid,
+        ablation,
+        out,
+        plot,
+        args.smoke,
+        time.perf_counter() - started,
+        0 if args.report_only else args.workers,
+    )
     print(out.read_text())
     print(f"[success] wrote {out} and {plot}")
     if failed:
