@@ -22,6 +22,7 @@ nav:
   - Policy and losses: policy.md
   - Configuration: config.md
   - Cluster: cluster.md
+  - Results: results.md
 validation:
   nav:
     omitted_files: warn
