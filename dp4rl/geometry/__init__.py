@@ -10,13 +10,14 @@ from dp4rl.geometry.camera import (
 )
 from dp4rl.geometry.quaternion import quat_multiply, quat_normalize, quat_to_rotmat
 from dp4rl.geometry.sampling import farthest_point_sample
-from dp4rl.geometry.voxels import VOXEL_CHANNELS, as_bounds, trilinear_sample, voxelize
+from dp4rl.geometry.voxels import VOXEL_CHANNELS, as_bounds, normalize_to_bounds, trilinear_sample, voxelize
 
 __all__ = [
     "VOXEL_CHANNELS",
     "as_bounds",
     "farthest_point_sample",
     "invert_rigid",
+    "normalize_to_bounds",
     "pixel_grid",
     "project_points",
     "quat_multiply",

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-__all__ = ["VOXEL_CHANNELS", "as_bounds", "trilinear_sample", "voxelize"]
+__all__ = ["VOXEL_CHANNELS", "as_bounds", "normalize_to_bounds", "trilinear_sample", "voxelize"]
 
 #: mean xyz (3), mean rgb (3), normalized voxel index (3), occupancy (1).
 VOXEL_CHANNELS = 10
@@ -31,6 +31,17 @@ def as_bounds(
     if not bool((out[0] < out[1]).all()):
         raise ValueError(f"bounds: every min must be below its max, got {out.tolist()}")
     return out
+
+
+def normalize_to_bounds(points: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
+    """Maps world points ``[..., 3]`` to ``[-1, 1]`` per axis over a ``[2, 3]`` box (see :func:`as_bounds`).
+
+    Examples:
+        >>> normalize_to_bounds(torch.tensor([[0.5, 0.0, 2.0]]), torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 2.0]]))
+        tensor([[ 0., -1.,  1.]])
+    """
+    lo, hi = bounds.to(points)
+    return 2 * (points - lo) / (hi - lo) - 1
 
 
 def voxelize(
@@ -105,8 +116,7 @@ def trilinear_sample(
     """
     batch_shape, channels = volume.shape[:-4], volume.shape[-4]
     num_points = points.shape[-2]
-    box = as_bounds(bounds, device=points.device, dtype=points.dtype)
-    normalized = 2 * (points - box[0]) / (box[1] - box[0]) - 1
+    normalized = normalize_to_bounds(points, as_bounds(bounds, device=points.device, dtype=points.dtype))
     # grid_sample reads (x, y, z) as (W, H, D) = (iz, iy, ix): reverse the axes.
     grid = normalized.flip(-1).reshape(-1, 1, 1, num_points, 3)
     sampled = F.grid_sample(

@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from dp4rl.checks import check_tensor
-from dp4rl.geometry import as_bounds
+from dp4rl.geometry import as_bounds, normalize_to_bounds
 from dp4rl.keys import LOCAL_FEAT, POINT_CLOUD
 
 __all__ = ["LocalPointEncoder"]
@@ -89,9 +89,7 @@ class LocalPointEncoder(TensorDictModuleBase):
         """``points [..., C]`` with xyz mapped to ``[-1, 1]`` over ``point_bounds`` (unchanged without them)."""
         if self.point_bounds is None:
             return points
-        lo, hi = self.point_bounds.to(points)
-        xyz = 2.0 * (points[..., :3] - lo) / (hi - lo) - 1.0
-        return torch.cat((xyz, points[..., 3:]), dim=-1)
+        return torch.cat((normalize_to_bounds(points[..., :3], self.point_bounds), points[..., 3:]), dim=-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         points = tensordict.get(self.in_keys[0])

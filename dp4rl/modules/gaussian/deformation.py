@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from dp4rl.checks import check_tensor
-from dp4rl.geometry import as_bounds, quat_normalize
+from dp4rl.geometry import as_bounds, normalize_to_bounds, quat_normalize
 from dp4rl.modules.gaussian.gaussians import Gaussians
 from dp4rl.modules.gaussian.mlp import ResidualMLP, positional_encoding
 
@@ -82,8 +82,7 @@ class DeformationNet(nn.Module):
                 f"batch dims {list(gaussians.batch_size)}"
             )
         current = gaussians.detach()
-        lo, hi = self.bounds.to(current.means)
-        normalized = 2.0 * (current.means - lo) / (hi - lo) - 1.0
+        normalized = normalize_to_bounds(current.means, self.bounds)
         inputs = torch.cat(
             (
                 current.means, current.quats, current.scales, current.opacities, current.colors,

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dp4rl.checks import check_tensor
-from dp4rl.geometry import as_bounds, quat_normalize, trilinear_sample
+from dp4rl.geometry import as_bounds, normalize_to_bounds, quat_normalize, trilinear_sample
 from dp4rl.modules.gaussian.gaussians import Gaussians
 from dp4rl.modules.gaussian.mlp import ResidualMLP, positional_encoding
 
@@ -154,8 +154,7 @@ class GaussianRegressor(nn.Module):
                 f"centres {list(centres.shape)} and feature_volume {list(feature_volume.shape)} must share batch dims"
             )
         features = trilinear_sample(feature_volume, centres, self.bounds)
-        lo, hi = self.bounds.to(centres)
-        normalized = 2.0 * (centres - lo) / (hi - lo) - 1.0
+        normalized = normalize_to_bounds(centres, self.bounds)
         h = torch.relu(
             self.trunk(torch.cat((positional_encoding(normalized, self.num_frequencies), features), -1))
         )
