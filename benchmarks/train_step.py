@@ -47,12 +47,9 @@ def build(encoder: str, overrides: list[str]):
     return cfg, policy, loss, buffer, optimizer
 
 
-def measure(
-    encoder: str, overrides: list[str], repeats: int, dynamics: bool = False
-) -> tuple[float, float, int]:
+def measure(encoder: str, overrides: list[str], repeats: int) -> tuple[dict[str, float], float, int]:
+    """Update times by phase (DP4: during and after the deformation warm-up), chunk latency, parameters."""
     cfg, policy, loss, buffer, optimizer = build(encoder, overrides)
-    if dynamics:  # past the deformation warm-up: loss_4d renders a second frame per sample
-        loss.world_model_loss.step.fill_(loss.world_model_loss.warmup_steps)
 
     def update():
         batch = buffer.sample()
@@ -61,7 +58,13 @@ def measure(
         sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
         optimizer.step()
 
-    update_ms = median_ms(update, repeats=repeats, warmup=2)
+    world = loss.world_model_loss
+    if world is None:
+        updates = {"": median_ms(update, repeats=repeats, warmup=2)}
+    else:
+        updates = {", deformation warm-up (loss_3d)": median_ms(update, repeats=repeats, warmup=2)}
+        world.step.fill_(world.warmup_steps)  # past the warm-up: loss_4d renders a second frame per sample
+        updates[" (loss_3d + loss_4d)"] = median_ms(update, repeats=repeats, warmup=2)
     # One env step's observation: the first window of a batch, its To frames kept, batch of one.
     observation = buffer.sample()[:1].select(*policy.encoder.in_keys)
     policy.actor.generator = torch.Generator().manual_seed(0)
@@ -72,7 +75,7 @@ def measure(
 
     latency_ms = median_ms(act, repeats=repeats)
     params = sum(p.numel() for p in policy.modules().parameters())
-    return update_ms, latency_ms, params
+    return updates, latency_ms, params
 
 
 def main() -> None:
@@ -89,14 +92,11 @@ def main() -> None:
     if not args.data:
         overrides.append("data.num_demos=2")
     rows, times = [], {}
-    for name, encoder, dynamics in (
-        ("dp3", "dp3", False),
-        ("dp4, deformation warm-up (loss_3d)", "dp4", False),
-        ("dp4 (loss_3d + loss_4d)", "dp4", True),
-    ):
-        update_ms, latency_ms, params = measure(encoder, overrides, args.repeats, dynamics)
-        times[name] = update_ms
-        rows.append((name, f"{params / 1e6:.2f}", f"{update_ms:.0f}", f"{latency_ms:.1f}"))
+    for encoder in ("dp3", "dp4"):
+        updates, latency_ms, params = measure(encoder, overrides, args.repeats)
+        for phase, update_ms in updates.items():
+            times[encoder + phase] = update_ms
+            rows.append((encoder + phase, f"{params / 1e6:.2f}", f"{update_ms:.0f}", f"{latency_ms:.1f}"))
     print(
         f"preset={args.preset}, one thread, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n"
     )
