@@ -273,16 +273,14 @@ def mean_std(values: list[float]) -> str:
     return f"{100 * statistics.mean(values):.1f} +- {100 * statistics.stdev(values):.1f}"
 
 
-def summary_row(label: str, cells: list[Cell]) -> list[str]:
-    done = [c for c in cells if c.finished]
-    curves = [c.success_rates() for c in done]
-    finals = [curve[max(curve)] for curve in curves]
-    top5 = [top5_mean(list(curve.values())) for curve in curves]
-    return [label, mean_std(finals), mean_std(top5), f"{len(done)}/{len(cells)}"]
-
-
 def top5_of_finished(cells: list[Cell]) -> list[float]:
     return [top5_mean(list(c.success_rates().values())) for c in cells if c.finished]
+
+
+def summary_row(label: str, cells: list[Cell]) -> list[str]:
+    done = [c for c in cells if c.finished]
+    finals = [curve[max(curve)] for curve in (c.success_rates() for c in done)]
+    return [label, mean_std(finals), mean_std(top5_of_finished(done)), f"{len(done)}/{len(cells)}"]
 
 
 def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
