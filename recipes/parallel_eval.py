@@ -28,7 +28,7 @@ from torchrl.envs.utils import step_mdp
 from dp4rl.keys import DONE, NEXT
 from dp4rl.modules.diffusion import DiffusionActor
 
-__all__ = ["make_parallel_env", "parallel_rollouts"]
+__all__ = ["make_parallel_env", "parallel_rollouts", "record_step"]
 
 
 def make_parallel_env(num_workers: int, create_env_fn: Callable[[], EnvBase]) -> ParallelEnv:
@@ -140,11 +140,21 @@ def _step(
     out = env.step(TensorDict({env.action_key: action, "_step": active}, batch_size=env.batch_size, device=env.device))
     observed, finished = out.get(NEXT), []
     for worker, episode in running.items():
-        step = episode.tensordict.set(NEXT, observed[worker])
-        episode.steps.append(step.select(*keys).clone() if keys is not None else step.clone())
-        if len(episode.steps) == max_steps or bool(step.get((NEXT, DONE)).any()):
+        following = record_step(episode.steps, episode.tensordict.set(NEXT, observed[worker]), keys, max_steps)
+        if following is None:
             finished.append(worker)
         else:
-            episode.tensordict = step_mdp(step, keep_other=True, exclude_action=False)
+            episode.tensordict = following
     return finished
+
+
+def record_step(
+    steps: list[TensorDictBase], step: TensorDictBase, keys: Sequence[NestedKey] | None, max_steps: int
+) -> TensorDictBase | None:
+    """Appends ``step`` (restricted to ``keys``) to ``steps``; returns the next step's input, as
+    ``env.rollout`` builds it, or ``None`` when the episode ended (done, or ``max_steps`` reached)."""
+    steps.append(step.select(*keys).clone() if keys is not None else step.clone())
+    if len(steps) == max_steps or bool(step.get((NEXT, DONE)).any()):
+        return None
+    return step_mdp(step, keep_other=True, exclude_action=False)
 

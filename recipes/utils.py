@@ -12,13 +12,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import DictConfig
-from parallel_eval import make_parallel_env, parallel_rollouts
+from parallel_eval import make_parallel_env, parallel_rollouts, record_step
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import ReplayBuffer
 from torchrl.envs import Compose, EnvBase, ExcludeTransform, ParallelEnv, Transform, TransformedEnv
-from torchrl.envs.utils import step_mdp
 
 from dp4rl import keys
 from dp4rl.data import DemoDataset, collect_demos, load_demo_buffer, workspace_bounds
@@ -298,12 +297,8 @@ def rollout_episode(
     steps = []
     try:
         tensordict = env.reset()
-        for _ in range(max_steps):
-            tensordict = env.step(actor(tensordict))
-            steps.append(tensordict.select(*kept).clone() if kept is not None else tensordict.clone())
-            if bool(tensordict.get((keys.NEXT, keys.DONE)).any()):
-                break
-            tensordict = step_mdp(tensordict, keep_other=True, exclude_action=False)
+        while tensordict is not None:
+            tensordict = record_step(steps, env.step(actor(tensordict)), kept, max_steps)
     finally:
         sampler.generator = None
     return torch.stack(steps)
