@@ -21,7 +21,7 @@ stronger policies at a proportional training cost.
 
     OMP_NUM_THREADS=1 python benchmarks/success.py            # the grid; writes docs/results.md + PNG
     python benchmarks/success.py --workers 2                  # two cells at a time (one core each)
-    python benchmarks/success.py --cells 'ablation/*seed0'    # a subset of the unfinished cells
+    python benchmarks/success.py --cells 'lift-*' 'door-*'    # a subset of the unfinished cells, in this order
     python benchmarks/success.py --report-only                # tables from the finished cells only
     python benchmarks/success.py --smoke                      # tiny end-to-end check in a temp folder
 """
@@ -472,7 +472,12 @@ def main() -> None:
     )
     parser.add_argument("--workers", type=int, default=1, help="cells run at once (one core each; default 1)")
     parser.add_argument(
-        "--cells", help="run only the unfinished cells whose folder matches this glob, e.g. 'ablation/*seed0'"
+        "--cells",
+        nargs="+",
+        default=["*"],
+        metavar="GLOB",
+        help="run only the unfinished cells whose folder matches one of these globs, in the globs' order "
+        "(a priority list), e.g. 'lift-*seed1' 'ablation/*seed1'",
     )
     args = parser.parse_args()
     settings = SMOKE if args.smoke else GRID
@@ -489,7 +494,14 @@ def main() -> None:
     failed: list[str] = []
     # Seed by seed (stable: grid cells before ablation cells), so a partial grid holds whole seeds.
     unfinished = sorted((c for c in cells if not c.finished), key=lambda c: c.seed)
-    todo = [c for c in unfinished if fnmatch.fnmatch(str(c.run_dir.relative_to(root)), args.cells or "*")]
+    todo = list(
+        {
+            id(c): c
+            for pattern in args.cells
+            for c in unfinished
+            if fnmatch.fnmatch(str(c.run_dir.relative_to(root)), pattern)
+        }.values()
+    )
     print(
         f"[success] {len(cells)} cells in {root}: {len(cells) - len(unfinished)} finished, {len(todo)} to run now"
     )
