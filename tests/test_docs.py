@@ -176,3 +176,79 @@ def test_readme_relative_links_exist():
     assert targets, "README.md has no relative links: the pattern is broken"
     missing = [t for t in targets if not (ROOT / t.split("#")[0]).exists()]
     assert not missing, f"README.md links to missing files: {missing}"
+
+
+CONFIG = ROOT / "recipes" / "config"
+
+
+def leaf_keys(node, prefix: str = "") -> dict[str, object]:
+    """Dotted key -> value of every leaf of a YAML mapping."""
+    leaves = {}
+    for key, value in node.items():
+        if isinstance(value, dict):
+            leaves.update(leaf_keys(value, f"{prefix}{key}."))
+        else:
+            leaves[f"{prefix}{key}"] = value
+    return leaves
+
+
+def yaml_text(value) -> str:
+    """A config value as the docs' tables write it (YAML scalars, flow lists)."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if value is None:
+        return "null"
+    if isinstance(value, list):
+        return "[" + ", ".join(yaml_text(v) for v in value) + "]"
+    return str(value)
+
+
+def markdown_table(text: str, heading: str) -> tuple[list[str], list[list[str]]]:
+    """The header and body rows of the first Markdown table after ``heading``, cells stripped."""
+    lines = text[text.index(heading) :].splitlines()
+    first = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    table = []
+    for line in lines[first:]:
+        if not line.startswith("|"):
+            break
+        table.append([cell.strip() for cell in line.strip().strip("|").split("|")])
+    return table[0], table[2:]
+
+
+def test_config_page_documents_every_group_option_and_key():
+    import yaml
+
+    page = (ROOT / "docs" / "config.md").read_text()
+    prose = re.sub(r"^```.*?^```", "", page, flags=re.DOTALL | re.MULTILINE)
+    code_spans = set(re.findall(r"`([^`]+)`", prose))
+    top = yaml.safe_load((CONFIG / "config.yaml").read_text())
+    top = {k: v for k, v in top.items() if k not in ("defaults", "hydra")}
+    undocumented = [key for key in leaf_keys(top) if key not in code_spans]
+    groups = {row[0].strip("`"): row[1] for row in markdown_table(page, "## Groups")[1]}
+    for group in sorted(p.name for p in CONFIG.iterdir() if p.is_dir()):
+        assert group in groups, f"docs/config.md: the group {group!r} is missing from the Groups table"
+        for option in sorted(CONFIG.glob(f"{group}/*.yaml")):
+            assert f"`{option.stem}`" in groups[group], f"docs/config.md: {group}={option.stem} is not listed"
+            if group != "preset":  # presets: the next test, value by value
+                keys = leaf_keys(yaml.safe_load(option.read_text()))
+                undocumented += [f"{group}.{key}" for key in keys if key not in code_spans]
+    assert not undocumented, f"docs/config.md does not document: {undocumented}"
+
+
+def test_config_page_preset_table_matches_the_preset_files():
+    import yaml
+
+    header, rows = markdown_table((ROOT / "docs" / "config.md").read_text(), "## Presets")
+    presets = [cell.strip("`") for cell in header[1:-1]]
+    assert sorted(presets) == sorted(p.stem for p in (CONFIG / "preset").glob("*.yaml")), presets
+    documented = {row[0].strip("`"): row[1:-1] for row in rows}
+    for column, preset in enumerate(presets):
+        values = leaf_keys(yaml.safe_load((CONFIG / "preset" / f"{preset}.yaml").read_text()))
+        del values["name"]
+        assert set(documented) == set(values), f"{preset}: keys differ: {set(documented) ^ set(values)}"
+        wrong = {
+            key: (documented[key][column], yaml_text(value))
+            for key, value in values.items()
+            if documented[key][column] != yaml_text(value)
+        }
+        assert not wrong, f"docs/config.md, preset {preset}: (documented, actual) {wrong}"
