@@ -6,6 +6,9 @@ docs_dir: docs
 strict: true
 theme:
   name: mkdocs
+extra_javascript:
+  - path: javascripts/mermaid.js   # draws the ```mermaid diagrams
+    type: module
 markdown_extensions:
   - tables
   - fenced_code
