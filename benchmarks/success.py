@@ -383,6 +383,22 @@ def all_cells(grid: list[Cell], ablation: dict[str, list[Cell]]) -> list[Cell]:
     return grid + [c for row in ablation.values() for c in row if c not in grid]
 
 
+def select_cells(cells: list[Cell], patterns: list[str], root: Path) -> list[Cell]:
+    """The cells whose folder under ``root`` matches one of ``patterns``, in run order.
+
+    Pattern by pattern (a priority list: a cell runs at its first matching pattern), and within a
+    pattern seed by seed (stable: grid cells before ablation cells), so a partial grid holds whole seeds.
+    """
+    by_seed = sorted(cells, key=lambda c: c.seed)
+    matched = (
+        c
+        for pattern in patterns
+        for c in by_seed
+        if fnmatch.fnmatch(str(c.run_dir.relative_to(root)), pattern)
+    )
+    return list({id(c): c for c in matched}.values())
+
+
 def write_report(
     settings: Settings,
     grid: list[Cell],
@@ -492,16 +508,8 @@ def main() -> None:
     cells = all_cells(grid, ablation)
     started = time.perf_counter()
     failed: list[str] = []
-    # Seed by seed (stable: grid cells before ablation cells), so a partial grid holds whole seeds.
-    unfinished = sorted((c for c in cells if not c.finished), key=lambda c: c.seed)
-    todo = list(
-        {
-            id(c): c
-            for pattern in args.cells
-            for c in unfinished
-            if fnmatch.fnmatch(str(c.run_dir.relative_to(root)), pattern)
-        }.values()
-    )
+    unfinished = [c for c in cells if not c.finished]
+    todo = select_cells(unfinished, args.cells, root)
     print(
         f"[success] {len(cells)} cells in {root}: {len(cells) - len(unfinished)} finished, {len(todo)} to run now"
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import subprocess
@@ -9,6 +10,34 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_success_module():
+    spec = importlib.util.spec_from_file_location("success", ROOT / "benchmarks" / "success.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["success"] = module  # dataclasses resolve their annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cells_run_pattern_by_pattern_then_seed_by_seed(tmp_path):
+    success = load_success_module()
+    grid, ablation = success.make_cells(success.GRID, tmp_path)
+    cells = success.all_cells(grid, ablation)
+    names = lambda chosen: [str(c.run_dir.relative_to(tmp_path)) for c in chosen]  # noqa: E731
+
+    everything = names(success.select_cells(cells, ["*"], tmp_path))
+    assert len(everything) == len(cells) == 48
+    seeds = [int(name.rsplit("seed", 1)[1]) for name in everything]
+    assert seeds == sorted(seeds)  # whole seeds first
+    assert everything[:3] == ["lift-dp-seed0", "lift-dp3-seed0", "lift-dp4-seed0"]
+
+    chosen = names(success.select_cells(cells, ["door-*seed1", "ablation/*-base-*", "door-dp-*"], tmp_path))
+    assert chosen == [
+        "door-dp-seed1", "door-dp3-seed1", "door-dp4-seed1",
+        "ablation/lift-base-seed0", "ablation/lift-base-seed1", "ablation/lift-base-seed2",
+        "door-dp-seed0", "door-dp-seed2",
+    ]  # fmt: skip
 
 
 def test_smoke_grid_runs_every_method_and_writes_the_report(tmp_path):
