@@ -286,8 +286,9 @@ def summary_row(label: str, cells: list[Cell]) -> list[str]:
 def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
     """DP4 against DP3 (and DP) per task, computed from the finished cells: never written by hand.
 
-    A difference counts as clear only when it exceeds the sum of the two methods' seed standard deviations
-    (with fewer than two seeds of either, nothing is clear).
+    A difference counts as clear only when it exceeds both the sum of the two methods' seed standard
+    deviations and twice its binomial standard error (``binomial_error``): two seeds can agree by chance,
+    and 20 episodes are a coarse measure. With fewer than two seeds of either method nothing is clear.
     """
     lines, wins, clear = [], 0, 0
     compared = 0
@@ -303,15 +304,19 @@ def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
         for other in ("dp3", "dp"):
             if not by_method.get(other):
                 continue
-            delta = 100 * (statistics.mean(by_method["dp4"]) - statistics.mean(by_method[other]))
-            spread = sum(
-                100 * statistics.stdev(v) if len(v) > 1 else math.inf
-                for v in (by_method["dp4"], by_method[other])
+            dp4, baseline = by_method["dp4"], by_method[other]
+            delta = 100 * (statistics.mean(dp4) - statistics.mean(baseline))
+            spread = sum(100 * statistics.stdev(v) if len(v) > 1 else math.inf for v in (dp4, baseline))
+            error = 100 * math.hypot(
+                *(binomial_error(statistics.mean(v), settings.eval_episodes, len(v)) for v in (dp4, baseline))
             )
-            is_clear = abs(delta) > spread
-            note = "clear" if is_clear else "within the seeds' spread"
+            is_clear = abs(delta) > max(spread, 2 * error)
             if math.isinf(spread):
                 note = "one seed: no spread to judge by"
+            elif is_clear:
+                note = f"clear: seeds' spread {spread:.1f}, 2 x binomial error {2 * error:.1f}"
+            else:
+                note = f"not clear: seeds' spread {spread:.1f}, 2 x binomial error {2 * error:.1f}"
             parts.append(f"{delta:+.1f} points vs {other} ({note})")
             if other == "dp3":
                 wins += delta > 0
@@ -322,10 +327,19 @@ def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
         return ["- no task has finished DP3 and DP4 cells yet"]
     lines.append(
         f"- **DP4's top-5 mean is above DP3's on {wins} of {compared} task(s), clearly (beyond the seeds' "
-        f"spread) on {clear}.**"
+        f"spread and twice the binomial error) on {clear}.**"
         + ("" if clear == compared else " Elsewhere this grid does not show DP4 beating DP3.")
     )
     return lines
+
+
+def binomial_error(rate: float, episodes: int, seeds: int) -> float:
+    """Standard error of a mean success rate over ``seeds`` runs, from the episodes alone.
+
+    Each run counts as one evaluation of ``episodes`` episodes: its evaluations reuse the same held-out
+    episode seeds, so averaging them does not shrink this error.
+    """
+    return math.sqrt(rate * (1.0 - rate) / episodes / seeds)
 
 
 def markdown_table(headers: list[str], rows: list[list[str]]) -> str:

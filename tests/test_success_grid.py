@@ -54,5 +54,42 @@ def test_smoke_grid_runs_every_method_and_writes_the_report(tmp_path):
     assert "| base |" in report and "| +dynamics |" in report and "incomplete" not in report
     assert (tmp_path / "results_success.png").stat().st_size > 0
     # Finished cells are not rerun.
-    again = subprocess.run([*command, "--root", str(tmp_path)], capture_output=True, text=True, env=env, cwd=ROOT)
-    assert again.returncode == 0 and "4 cells in" in again.stdout and "4 finished, 0 to run now" in again.stdout
+    again = subprocess.run(
+        [*command, "--root", str(tmp_path)], capture_output=True, text=True, env=env, cwd=ROOT
+    )
+    assert (
+        again.returncode == 0 and "4 cells in" in again.stdout and "4 finished, 0 to run now" in again.stdout
+    )
+
+
+def test_verdict_needs_the_gap_to_beat_seed_spread_and_binomial_error(tmp_path):
+    success = load_success_module()
+    grid, _ = success.make_cells(success.GRID, tmp_path)
+
+    def finish(task, method, top5_by_seed):
+        for cell, rate in zip(
+            [c for c in grid if (c.task, c.method) == (task, method)], top5_by_seed, strict=False
+        ):
+            (cell.run_dir / "metrics" / "scalars" / "eval").mkdir(parents=True)
+            rows = "".join(f"{step},{rate}\n" for step in (200, 400, 600))
+            (cell.run_dir / "metrics" / "scalars" / "eval" / "success_rate.csv").write_text(rows)
+            cell.final_checkpoint.parent.mkdir(parents=True)
+            cell.final_checkpoint.touch()
+
+    finish("lift", "dp4", [0.9, 0.85, 0.9])
+    finish("lift", "dp3", [0.3, 0.35, 0.3])  # a 55-point gap: beyond both
+    finish("door", "dp4", [0.85, 0.85])
+    finish("door", "dp3", [0.73, 0.73])  # identical seeds (no spread), but 12 points < 2 x binomial error
+    finish("can", "dp4", [0.5])
+    finish("can", "dp3", [0.2])  # one seed
+    lines = success.verdict(success.GRID, grid)
+    assert lines[0].startswith("- lift: DP4 top-5 mean +56.7 points vs dp3 (clear: "), lines[0]
+    assert lines[1].startswith(
+        "- door: DP4 top-5 mean +12.0 points vs dp3 (not clear: seeds' spread 0.0, "
+    ), lines[1]
+    assert "one seed: no spread to judge by" in lines[2]
+    assert (
+        lines[3].startswith("- **DP4's top-5 mean is above DP3's on 3 of 3 task(s), clearly")
+        and "on 1.**" in lines[3]
+    )
+    assert "vs dp (" not in "".join(lines)  # no DP cell finished: no comparison with DP
