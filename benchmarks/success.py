@@ -284,12 +284,7 @@ def summary_row(label: str, cells: list[Cell]) -> list[str]:
 
 
 def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
-    """DP4 against DP3 (and DP) per task, computed from the finished cells: never written by hand.
-
-    A difference counts as clear only when it exceeds both the sum of the two methods' seed standard
-    deviations and twice its binomial standard error (``binomial_error``): two seeds can agree by chance,
-    and 20 episodes are a coarse measure. With fewer than two seeds of either method nothing is clear.
-    """
+    """DP4 against DP3 (and DP) per task, computed from the finished cells: never written by hand."""
     lines, wins, clear = [], 0, 0
     compared = 0
     for task in settings.tasks:
@@ -304,25 +299,14 @@ def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
         for other in ("dp3", "dp"):
             if not by_method.get(other):
                 continue
-            dp4, baseline = by_method["dp4"], by_method[other]
-            delta = 100 * (statistics.mean(dp4) - statistics.mean(baseline))
-            spread = sum(100 * statistics.stdev(v) if len(v) > 1 else math.inf for v in (dp4, baseline))
-            error = 100 * math.hypot(
-                *(binomial_error(statistics.mean(v), settings.eval_episodes, len(v)) for v in (dp4, baseline))
-            )
-            is_clear = abs(delta) > max(spread, 2 * error)
-            if math.isinf(spread):
-                note = "one seed: no spread to judge by"
-            elif is_clear:
-                note = f"clear: seeds' spread {spread:.1f}, 2 x binomial error {2 * error:.1f}"
-            else:
-                note = f"not clear: seeds' spread {spread:.1f}, 2 x binomial error {2 * error:.1f}"
+            delta, is_clear, note = gap(by_method["dp4"], by_method[other], settings.eval_episodes)
             parts.append(f"{delta:+.1f} points vs {other} ({note})")
             if other == "dp3":
                 wins += delta > 0
                 clear += is_clear and delta > 0
-        seeds = min(len(by_method["dp4"]), len(by_method["dp3"]))
-        lines.append(f"- {task}: DP4 top-5 mean {', '.join(parts)}; {seeds} seed(s) of each")
+        lines.append(
+            f"- {task}: DP4 top-5 mean {', '.join(parts)}; {seed_counts(by_method['dp4'], by_method['dp3'])}"
+        )
     if not compared:
         return ["- no task has finished DP3 and DP4 cells yet"]
     lines.append(
@@ -331,6 +315,48 @@ def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
         + ("" if clear == compared else " Elsewhere this grid does not show DP4 beating DP3.")
     )
     return lines
+
+
+def ablation_verdict(settings: Settings, ablation: dict[str, list[Cell]]) -> list[str]:
+    """Each ablation row's top-5 mean against ``base``, judged as ``gap`` judges it."""
+    base = top5_of_finished(ablation["base"])
+    if not base:
+        return ["- base has no finished seed yet"]
+    lines = []
+    for row, cells in ablation.items():
+        values = top5_of_finished(cells)
+        if row != "base" and values:
+            delta, _, note = gap(values, base, settings.eval_episodes)
+            lines.append(
+                f"- {row}: top-5 mean {delta:+.1f} points vs base ({note}); {seed_counts(values, base)}"
+            )
+    return lines
+
+
+def seed_counts(first: list[float], second: list[float]) -> str:
+    return (
+        f"{len(first)} seed(s) of each"
+        if len(first) == len(second)
+        else f"{len(first)} and {len(second)} seeds"
+    )
+
+
+def gap(first: list[float], second: list[float], episodes: int) -> tuple[float, bool, str]:
+    """How far the mean of ``first`` (success rates, one per seed) is above ``second``'s, and whether clearly.
+
+    Clear only beyond both the sum of the two seed standard deviations and twice the difference's
+    binomial standard error (``binomial_error``): two seeds can agree by chance, and 20 episodes are a
+    coarse measure. With one seed of either, nothing is clear. Returns the gap in points, whether it is
+    clear, and the reason as the report writes it.
+    """
+    delta = 100 * (statistics.mean(first) - statistics.mean(second))
+    if min(len(first), len(second)) < 2:
+        return delta, False, "one seed: no spread to judge by"
+    spread = 100 * (statistics.stdev(first) + statistics.stdev(second))
+    error = 100 * math.hypot(*(binomial_error(statistics.mean(v), episodes, len(v)) for v in (first, second)))
+    is_clear = abs(delta) > max(spread, 2 * error)
+    judged = "clear" if is_clear else "not clear"
+    return delta, is_clear, f"{judged}: seeds' spread {spread:.1f}, 2 x binomial error {2 * error:.1f}"
 
 
 def binomial_error(rate: float, episodes: int, seeds: int) -> float:
@@ -483,6 +509,8 @@ def write_report(
         "image terms and no dynamics; `+dynamics` is full DP4 (`loss_3d` with RGB and depth, and `loss_4d`).",
         "",
         markdown_table(["row", *headers[1:]], [summary_row(row, cells) for row, cells in ablation.items()]),
+        "",
+        *ablation_verdict(settings, ablation),
         "",
     ]
     out.write_text("\n".join(lines))

@@ -64,11 +64,11 @@ def test_smoke_grid_runs_every_method_and_writes_the_report(tmp_path):
 
 def test_verdict_needs_the_gap_to_beat_seed_spread_and_binomial_error(tmp_path):
     success = load_success_module()
-    grid, _ = success.make_cells(success.GRID, tmp_path)
+    grid, ablation = success.make_cells(success.GRID, tmp_path)
 
-    def finish(task, method, top5_by_seed):
+    def finish(task, method, top5_by_seed, cells=grid):
         for cell, rate in zip(
-            [c for c in grid if (c.task, c.method) == (task, method)], top5_by_seed, strict=False
+            [c for c in cells if (c.task, c.method) == (task, method)], top5_by_seed, strict=False
         ):
             (cell.run_dir / "metrics" / "scalars" / "eval").mkdir(parents=True)
             rows = "".join(f"{step},{rate}\n" for step in (200, 400, 600))
@@ -93,3 +93,15 @@ def test_verdict_needs_the_gap_to_beat_seed_spread_and_binomial_error(tmp_path):
         and "on 1.**" in lines[3]
     )
     assert "vs dp (" not in "".join(lines)  # no DP cell finished: no comparison with DP
+
+    finish("lift", "dp4", [0.4, 0.45], cells=ablation["base"])
+    finish("lift", "dp4", [0.45], cells=ablation["+RGB"])
+    rows = success.ablation_verdict(success.GRID, ablation)
+    assert (
+        rows[0] == "- +RGB: top-5 mean +2.5 points vs base (one seed: no spread to judge by); 1 and 2 seeds"
+    )
+    # +dynamics is the grid's DP4 (lift: 0.9, 0.85, 0.9): 45.8 points above base, beyond both measures.
+    assert rows[-1].startswith("- +dynamics: top-5 mean +45.8 points vs base (clear: ") and rows[-1].endswith(
+        "3 and 2 seeds"
+    )
+    assert len(rows) == 2  # +depth and +RGB+depth have no finished seed
