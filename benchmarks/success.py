@@ -13,11 +13,11 @@ finished and not rerun; an interrupted cell continues from its last checkpoint (
 Nothing here is tuned on the evaluation seeds.
 
 Budget, measured on the 2-core development machine with two cells at a time (``--workers 2``, one
-thread each, other work on the machine too): a Lift cell takes 5-9 min (DP3 5.2, DP 6.6, DP4 8.9), a
-Stack cell 12-20 min (DP3 12.1, DP 13.9, DP4 19.8); evaluation is most of it for the harder tasks, as
-failing episodes run to ``EVAL_MAX_STEPS``. The whole grid (48 cells) is therefore ~10 h of cell time,
-~5 h of wall time at two workers; the demo sets take ~7 min to collect. Raise ``UPDATES`` for
-stronger policies at a proportional training cost.
+thread each): a Lift cell takes 3-12 min, a Door cell 6-12, a Stack cell 7-32 and a PickPlaceCan cell
+11-17 (DP4 the slowest of each; the spread is mostly other work on the machine). Evaluation is most of
+it for the harder tasks, as failing episodes run to ``EVAL_MAX_STEPS``. The whole grid (48 cells) is
+~6-8 h of cell time, ~3-4 h of wall time at two workers; the demo sets take ~7 min to collect. Raise
+``UPDATES`` for stronger policies at a proportional training cost.
 
     OMP_NUM_THREADS=1 python benchmarks/success.py            # the grid; writes docs/results.md + PNG
     python benchmarks/success.py --workers 2                  # two cells at a time (one core each)
