@@ -14,7 +14,7 @@ Nothing here is tuned on the evaluation seeds.
 
 Budget, measured on the 2-core development machine with two cells at a time (``--workers 2``, one
 thread each): a Lift cell takes 3-12 min, a Door cell 6-12, a Stack cell 7-32 and a PickPlaceCan cell
-11-17 (DP4 the slowest of each; the spread is mostly other work on the machine). Evaluation is most of
+11-17 (the spread is mostly other work on the machine at the time). Evaluation is most of
 it for the harder tasks, as failing episodes run to ``EVAL_MAX_STEPS``. The whole grid (48 cells) is
 ~6-8 h of cell time, ~3-4 h of wall time at two workers; the demo sets take ~7 min to collect. Raise
 ``UPDATES`` for stronger policies at a proportional training cost.
