@@ -373,14 +373,17 @@ def markdown_table(headers: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
 
 
-def git_commit() -> str:
+def git_commit(outputs: list[Path]) -> str:
+    """HEAD, and whether the tree differs from it (besides ``outputs``, which the report rewrites itself)."""
+
     def git(*args: str) -> str:
         return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
 
     commit = git("rev-parse", "HEAD") or "unknown"
-    return commit + (
-        " (with uncommitted changes)" if git("status", "--porcelain", "--untracked-files=no") else ""
-    )
+    # A pathspec outside the repository is an error to git: only the outputs inside it are excluded.
+    excluded = [f":(exclude){path.resolve()}" for path in outputs if path.resolve().is_relative_to(REPO)]
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", str(REPO), *excluded)
+    return commit + (" (with uncommitted changes)" if dirty else "")
 
 
 def plot_curves(settings: Settings, grid: list[Cell], path: Path) -> None:
@@ -465,7 +468,7 @@ def write_report(
         f"- date: {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPUs, Python {platform.python_version()}; load average at the end: {load}",
-        f"- commit: {git_commit()}",
+        f"- commit: {git_commit([out, plot])}",
         f"- wall time: {duration(sum(cell_seconds(c) for c in cells))} of recipe runs in total "
         f"(this invocation: {duration(wall)}, {workers} cell(s) at a time); one torch thread per run",
         f"- budget per cell: preset `{settings.preset}`, {settings.num_demos} demos per task (one demo set per task, shared "
