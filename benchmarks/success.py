@@ -478,7 +478,8 @@ def write_report(
         f"- DP4's world model: {world_model_settings(grid)}; these are the paper's lambdas and the preset's "
         "sizes, not tuned (nothing here is tuned on the evaluation seeds)",
         f"- one evaluation of {settings.eval_episodes} episodes has a binomial standard error of up to "
-        f"{50 / math.sqrt(settings.eval_episodes):.0f} points, so single-seed differences of that size are noise",
+        f"{100 * binomial_error(0.5, settings.eval_episodes, 1):.0f} points, so single-seed differences of that size "
+        "are noise",
         "- final = the last evaluation; top-5 mean = the mean of the five best evaluations of a run (the "
         "paper's metric; of all of them when a run has fewer); mean +- sample std over the finished seeds",
     ]

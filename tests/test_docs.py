@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import yaml
 from torchrl.envs import EnvBase
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -170,8 +171,13 @@ def test_mkdocs_build_fails_on_a_broken_link(tmp_path, broken, message):
 MARKDOWN_LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
 
 
+def prose(text: str) -> str:
+    """A Markdown page without its fenced code blocks."""
+    return re.sub(r"```.*?```", "", text, flags=re.DOTALL)
+
+
 def test_readme_relative_links_exist():
-    text = re.sub(r"```.*?```", "", (ROOT / "README.md").read_text(), flags=re.DOTALL)
+    text = prose((ROOT / "README.md").read_text())
     targets = [t for t in MARKDOWN_LINK.findall(text) if not re.match(r"^(?:[a-z]+:|#)", t)]
     assert targets, "README.md has no relative links: the pattern is broken"
     missing = [t for t in targets if not (ROOT / t.split("#")[0]).exists()]
@@ -216,11 +222,8 @@ def markdown_table(text: str, heading: str) -> tuple[list[str], list[list[str]]]
 
 
 def test_config_page_documents_every_group_option_and_key():
-    import yaml
-
     page = (ROOT / "docs" / "config.md").read_text()
-    prose = re.sub(r"^```.*?^```", "", page, flags=re.DOTALL | re.MULTILINE)
-    code_spans = set(re.findall(r"`([^`]+)`", prose))
+    code_spans = set(re.findall(r"`([^`]+)`", prose(page)))
     top = yaml.safe_load((CONFIG / "config.yaml").read_text())
     top = {k: v for k, v in top.items() if k not in ("defaults", "hydra")}
     undocumented = [key for key in leaf_keys(top) if key not in code_spans]
@@ -236,8 +239,6 @@ def test_config_page_documents_every_group_option_and_key():
 
 
 def test_config_page_preset_table_matches_the_preset_files():
-    import yaml
-
     header, rows = markdown_table((ROOT / "docs" / "config.md").read_text(), "## Presets")
     presets = [cell.strip("`") for cell in header[1:-1]]
     assert sorted(presets) == sorted(p.stem for p in (CONFIG / "preset").glob("*.yaml")), presets
