@@ -46,9 +46,7 @@ def unproject_depth(depth: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tens
     return torch.stack((x, y, depth), dim=-1)
 
 
-def project_points(
-    points: torch.Tensor, intrinsics: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
+def project_points(points: torch.Tensor, intrinsics: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Projects camera-frame points ``[..., N, 3]`` to pixels.
 
     Returns:

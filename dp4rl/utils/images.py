@@ -95,13 +95,18 @@ def save_world_model_grid(
         names += [
             f"{kind} {step}" for kind in ("observed RGB", "rendered RGB", "observed depth", "rendered depth")
         ]
-        rgb, depth, alpha = world_model_loss.rasterizer(g, targets.intrinsics, targets.cam_to_world)
+        rasterizer = world_model_loss.rasterizer
+        rgb, depth, alpha = rasterizer(g, targets.intrinsics, targets.cam_to_world)
         observed = torch.where(targets.depth_mask, targets.depth, far + 1.0)
+        # The surface depth, where the render is opaque: the paper's un-normalised D shades the
+        # silhouette's fading edge as if it were near.
+        if getattr(rasterizer, "depth_mode", "expected") == "accumulated":
+            depth = depth / alpha.clamp_min(1e-6)
         tiles += [
             targets.rgb,
             rgb,
             _grey(observed, near, far),
-            _grey(torch.where(alpha > 0, depth, far + 1.0), near, far),
+            _grey(torch.where(alpha > 0.5, depth, far + 1.0), near, far),
         ]
     grid = _tile([[tile[row] for tile in tiles] for row in range(len(batch))])
     grid = (grid.clamp(0, 1) * 255).round().to(torch.uint8)
