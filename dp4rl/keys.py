@@ -44,6 +44,8 @@ EPISODE_SEED = "episode_seed"
 FRAME_INDEX = "frame_index"
 # bool [B]: the batch's ("next", ...) frame is a stored frame, not the last one repeated as padding.
 NEXT_FRAME_VALID = "next_frame_valid"
+# bool [..., 1]: torchrl's InitTracker key, True at the first step of an episode.
+IS_INIT = "is_init"
 REWARD = "reward"
 DONE = "done"
 TERMINATED = "terminated"

@@ -39,7 +39,6 @@ from dp4rl.utils.ema import EMA
 
 __all__ = [
     "EVENT_DIMS",
-    "IS_INIT",
     "Policy",
     "PolicySpec",
     "TrainedPolicy",
@@ -48,9 +47,6 @@ __all__ = [
     "make_policy",
     "observation_transforms",
 ]
-
-# torchrl's InitTracker key (what make_env_transform adds): True at the first step of an episode.
-IS_INIT = "is_init"
 
 #: Per-frame observation keys a policy can read, with their number of event dims (for the frame history).
 EVENT_DIMS: dict[str, int] = {keys.POINT_CLOUD: 2, keys.VOXEL_GRID: 4, keys.AGENT_POS: 1, keys.RGB: 3}
@@ -432,7 +428,7 @@ class TrainedPolicy(TensorDictModuleBase):
         for transform in self.transforms:
             frame = transform(frame)
         frame = frame.select(*self.policy.observation_keys)
-        is_init = tensordict.get(IS_INIT, None)
+        is_init = tensordict.get(keys.IS_INIT, None)
         if is_init is None or self._history is None:  # the first call after reset() starts every row
             is_init = torch.full((*frame.batch_size, 1), self._history is None, dtype=torch.bool)
         is_init = is_init.to(self.device, torch.bool)
@@ -442,7 +438,7 @@ class TrainedPolicy(TensorDictModuleBase):
                 "call reset() before changing the batch"
             )
         self._history = self._push(frame, is_init)
-        step = self._history.clone(False).set(IS_INIT, is_init)
+        step = self._history.clone(False).set(keys.IS_INIT, is_init)
         if self._state is not None:
             step.update(self._state)
         step = self.env_actor(step)

@@ -11,8 +11,9 @@ import torch
 from tensordict import TensorDict
 
 from dp4rl import keys, load_policy
+from dp4rl.keys import IS_INIT
 from dp4rl.modules.encoders import ImageEncoder
-from dp4rl.policy import IS_INIT, Policy, PolicySpec, TrainedPolicy, make_policy
+from dp4rl.policy import Policy, PolicySpec, TrainedPolicy, make_policy
 from dp4rl.utils import EMA
 from dp4rl.utils.checkpoint import load_checkpoint, save_checkpoint
 

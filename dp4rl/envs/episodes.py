@@ -32,12 +32,10 @@ from torchrl.collectors import Collector, MultiAsyncCollector
 from torchrl.data import Unbounded
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 
-from dp4rl.keys import EPISODE_SEED, NEXT
+from dp4rl.keys import EPISODE_SEED, IS_INIT, NEXT
 
 __all__ = ["EpisodeNoise", "SeedEpisodes", "seeded_episodes"]
 
-# torchrl's InitTracker key: True at the first step of an episode.
-_IS_INIT = "is_init"
 # What the collector adds to each step, and drops from what seeded_episodes yields.
 _COLLECTOR = "collector"
 
@@ -147,17 +145,17 @@ class EpisodeNoise(TensorDictModuleBase):
         super().__init__()
         self.policy = policy
         self.sampler = policy if sampler is None else sampler
-        self.in_keys = list(dict.fromkeys([*policy.in_keys, _IS_INIT, EPISODE_SEED]))
+        self.in_keys = list(dict.fromkeys([*policy.in_keys, IS_INIT, EPISODE_SEED]))
         self.out_keys = list(policy.out_keys)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        missing = [key for key in (_IS_INIT, EPISODE_SEED) if key not in tensordict.keys()]
+        missing = [key for key in (IS_INIT, EPISODE_SEED) if key not in tensordict.keys()]
         if missing:
             raise KeyError(
                 f"EpisodeNoise: missing {missing} in the step (got {sorted(map(str, tensordict.keys()))}); "
                 "the env needs torchrl's InitTracker and dp4rl's SeedEpisodes"
             )
-        is_init = tensordict.get(_IS_INIT)
+        is_init = tensordict.get(IS_INIT)
         if is_init.numel() != 1:
             raise ValueError(
                 f"EpisodeNoise: expected one episode per step ('is_init' of shape [1]), got "
