@@ -143,6 +143,22 @@ def test_rerun_with_other_settings_is_refused(lift_demos):
         collect_demos("Lift", EPISODES, lift_demos.root, progress=False, **{**SETTINGS, "image_size": 48})
 
 
+def test_complete_dataset_without_final_frames_still_trains(lift_demos, tmp_path, caplog):
+    """A dataset collected before final frames were stored: loaded as it is, its padded next frames
+    masked out of ``loss_4d``; adding episodes to it is refused, naming the setting."""
+    config = {key: value for key, value in lift_demos.config.items() if key != "final_frame"}
+    writer = DemoWriter(tmp_path, config)
+    for number in range(EPISODES):
+        writer.commit(lift_demos.episode(number)[:-1].exclude(FINAL_FRAME, EPISODE).clone())
+    with caplog.at_level(logging.WARNING, logger="dp4rl.data.collect"):
+        old = collect_demos("Lift", EPISODES, tmp_path, progress=False, **SETTINGS)
+    assert "without final frames" in caplog.text and len(old) == EPISODES
+    batch = load_demo_buffer(old, batch_size=256, generator=torch.Generator().manual_seed(0)).sample()
+    assert 0 < int(batch[NEXT_FRAME_VALID].sum()) < 256
+    with pytest.raises(ValueError, match=r"final_frame: None on disk vs True now"):
+        collect_demos("Lift", EPISODES + 1, tmp_path, progress=False, **SETTINGS)
+
+
 def _committed_episodes(root):
     try:
         return len(json.loads((root / "index.json").read_text())["episodes"])

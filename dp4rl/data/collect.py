@@ -19,13 +19,14 @@ import os
 import time
 from collections.abc import Sequence
 from contextlib import closing
+from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from dp4rl.data.point_cloud import point_cloud_transform
-from dp4rl.data.storage import DemoDataset, DemoWriter
+from dp4rl.data.storage import CONFIG_FILE, DemoDataset, DemoWriter, _canonical
 from dp4rl.data.workspace import workspace_bounds
 from dp4rl.envs import env_settings, make_env, make_expert, seeded_episodes
 from dp4rl.keys import (
@@ -141,6 +142,9 @@ def collect_demos(
         "fast_render": fast_render,
         "final_frame": True,
     }
+    old = _complete_without_final_frames(root, config, num_episodes)
+    if old is not None:
+        return old
     writer = DemoWriter(root, config, capacity=num_episodes * horizon)
     if writer.num_episodes >= num_episodes:
         logger.info(
@@ -170,6 +174,27 @@ def collect_demos(
         env.close()
     logger.info("%s: %d episodes after %d attempts", root, writer.num_episodes, writer.attempts)
     return DemoDataset(root)
+
+
+def _complete_without_final_frames(root, config, num_episodes) -> DemoDataset | None:
+    """A dataset collected before final frames were stored, with these settings and enough episodes.
+
+    It still trains: the world model masks the windows whose frame ``t + 1`` would be padding
+    (``next_frame_valid``). More episodes cannot be added to it, because the new ones would end
+    differently; the writer then refuses it, naming the setting.
+    """
+    stored = DemoDataset(root) if (Path(root) / CONFIG_FILE).exists() else None
+    if stored is None or "final_frame" in stored.config:
+        return None
+    if stored.config != {key: value for key, value in _canonical(config).items() if key != "final_frame"}:
+        return None
+    if len(stored.episodes) < num_episodes:
+        return None
+    logger.warning(
+        "%s was collected without final frames: loss_4d skips the last window of each of its %d episodes "
+        "(collect into a new root to train on them)", root, len(stored.episodes)
+    )
+    return stored
 
 
 def _run_expert(env, expert, writer, num_episodes, seed, max_failures, progress, to_point_cloud) -> None:
