@@ -96,6 +96,24 @@ def test_conditioned_on_equals_forward_and_condition_matters():
     assert not torch.allclose(unet(sample, steps, cond), unet(sample, steps + 1, cond))
 
 
+
+def test_denoising_loop_reuses_its_conv_taps_only_while_the_weights_are_unchanged():
+    unet = _unet()
+    sample, cond = torch.randn(2, 4, 3), torch.randn(2, 8)
+    denoise = unet.conditioned_on(cond)
+    with torch.no_grad():
+        first = denoise(sample, 5)
+        copies = len(denoise.keywords["taps"])
+        again = denoise(sample, 5)
+        assert len(denoise.keywords["taps"]) == copies > 0  # the second step made no new copy
+        for module in unet.modules():
+            if isinstance(module, _SameConv1d):
+                module.weight.mul_(2.0)  # an in-place update, as an optimizer step or an EMA makes
+        updated = denoise(sample, 5)
+    assert torch.equal(first, again)
+    torch.testing.assert_close(updated, unet(sample, 5, cond), rtol=0, atol=0)
+    assert not torch.allclose(updated, first)
+
 # ----- NoiseScheduler vs diffusers ---------------------------------------------------------------------
 
 

@@ -37,6 +37,10 @@ class _SameConv1d(nn.Module):
     the same output with 5x fewer FLOPs at the coarse levels, where most weights are. The weight is
     stored tap-major, ``[kernel_size, out, in]``, so the used taps are one contiguous block and batch-1
     inference (bound by reading weights) only reads those. Initialized like ``nn.Conv1d``.
+
+    The used taps, ``[out, in, taps]``, are not contiguous in that layout and the convolution copies
+    them at every call; ``taps``, a dict one denoising loop passes to every call, keeps each copy for
+    the loop's later steps (10 DDIM steps made ~55 such copies per step, a fifth of a batch-1 chunk).
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int) -> None:
@@ -47,11 +51,17 @@ class _SameConv1d(nn.Module):
         )
         self.bias = nn.Parameter(torch.empty(out_channels).uniform_(-bound, bound))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, taps: dict | None = None) -> torch.Tensor:
         half = self.weight.shape[0] // 2
         reach = min(half, x.shape[-1] - 1)
-        taps = self.weight[half - reach : half + reach + 1].permute(1, 2, 0)
-        return nn.functional.conv1d(x, taps, self.bias, padding=reach)
+        # The weight's version: a copy made before an in-place update (an optimizer step) is not reused.
+        key = (self, reach, self.weight._version)
+        weight = None if taps is None else taps.get(key)
+        if weight is None:
+            weight = self.weight[half - reach : half + reach + 1].permute(1, 2, 0).contiguous()
+            if taps is not None:
+                taps[key] = weight
+        return nn.functional.conv1d(x, weight, self.bias, padding=reach)
 
 
 class _ConvNormMish(nn.Sequential):
@@ -61,6 +71,10 @@ class _ConvNormMish(nn.Sequential):
             nn.GroupNorm(n_groups, out_channels),
             nn.Mish(),
         )
+
+    def forward(self, x: torch.Tensor, taps: dict | None = None) -> torch.Tensor:
+        conv, norm, mish = self
+        return mish(norm(conv(x, taps)))
 
 
 class _FiLMResidualBlock(nn.Module):
@@ -75,9 +89,9 @@ class _FiLMResidualBlock(nn.Module):
             nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
         )
 
-    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, film: torch.Tensor, taps: dict | None = None) -> torch.Tensor:
         scale, bias = film.unsqueeze(-1).chunk(2, dim=1)
-        return self.conv_out(self.conv_in(x) * scale + bias) + self.residual(x)
+        return self.conv_out(self.conv_in(x, taps) * scale + bias, taps) + self.residual(x)
 
 
 class ConditionalUnet1D(nn.Module):
@@ -210,11 +224,12 @@ class ConditionalUnet1D(nn.Module):
         """Returns ``denoise(sample, timestep)`` for a fixed ``cond [..., C]``.
 
         The condition's share of every FiLM layer is computed here once, so a denoising loop over the
-        same ``cond`` only pays for the step's share at each step.
+        same ``cond`` only pays for the step's share at each step; the convolutions' used taps are
+        copied once per loop too (kept until ``denoise`` is dropped).
         """
         check_tensor("cond", cond, (self.cond_dim,), floating=True)
         cond_film = self.film_cond(nn.functional.mish(cond.reshape(-1, self.cond_dim)))
-        return functools.partial(self._denoise, cond_film=cond_film, batch_shape=cond.shape[:-1])
+        return functools.partial(self._denoise, cond_film=cond_film, batch_shape=cond.shape[:-1], taps={})
 
     def _denoise(
         self,
@@ -223,6 +238,7 @@ class ConditionalUnet1D(nn.Module):
         *,
         cond_film: torch.Tensor,
         batch_shape: torch.Size,
+        taps: dict,
     ) -> torch.Tensor:
         check_tensor("sample", sample, (None, self.action_dim), floating=True)
         if sample.shape[:-2] != batch_shape:
@@ -238,14 +254,15 @@ class ConditionalUnet1D(nn.Module):
 
         skips = []
         for level, (block_a, block_b) in enumerate(self.down_blocks):
-            x = block_b(block_a(x, next(films)), next(films))
+            x = block_b(block_a(x, next(films), taps), next(films), taps)
             if level > 0:
                 skips.append(x)
             if level < len(self.downsamples):
                 x = self.downsamples[level](x)
         for mid in self.mid_blocks:
-            x = mid(x, next(films))
+            x = mid(x, next(films), taps)
         for (block_a, block_b), upsample in zip(self.up_blocks, self.upsamples, strict=True):
             x = torch.cat([x, skips.pop()], dim=1)
-            x = upsample(block_b(block_a(x, next(films)), next(films)))
-        return self.final(x).transpose(1, 2).reshape(sample.shape)
+            x = upsample(block_b(block_a(x, next(films), taps), next(films), taps))
+        final_block, projection = self.final
+        return projection(final_block(x, taps)).transpose(1, 2).reshape(sample.shape)
