@@ -94,7 +94,7 @@ def report(root: Path, plot: Path | None) -> str:
         finals = [per_seed[max(per_seed)] for per_seed in rates.values() if per_seed]
         final = percent(statistics.mean(finals)) if finals else "-"
         lines.append(f"| {task} | {method} | {len(finals)} | {'; '.join(parts) or 'running'} | {final} |")
-        curves[task, method] = (steps, means)
+        curves[task, method] = (steps, means, len(finals))
         for seed, run_dir in sorted(seeds.items()):
             scalars = run_dir / "metrics" / "scalars" / "train"
             last = [read_scalars(scalars / f"{term}.csv") for term in TERMS]
@@ -128,10 +128,10 @@ def write_plot(curves: dict, path: Path) -> None:
     tasks = sorted({task for task, _ in curves})
     figure, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.4), squeeze=False)
     for axis, task in zip(axes[0], tasks, strict=True):
-        for (row_task, method), (steps, means) in sorted(curves.items()):
+        for (row_task, method), (steps, means, seeds) in sorted(curves.items()):
             if row_task == task and steps:
-                axis.plot(steps, [100 * m for m in means], marker="o", label=method)
-        axis.set(title=task, xlabel="updates", ylabel="validation success, %", ylim=(-5, 105))
+                axis.plot(steps, [100 * m for m in means], marker="o", label=f"{method} ({seeds} seeds)")
+        axis.set(title=task, xlabel="updates", ylabel="validation success, % (mean)", ylim=(-5, 105))
         axis.grid(alpha=0.3)
         axis.legend(fontsize=8)
     figure.tight_layout()
