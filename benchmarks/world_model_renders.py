@@ -60,8 +60,6 @@ def load_run(run_dir: Path, data_root: Path, episodes: int, seed: int):
     bounds = builders.task_bounds(cfg)
     policy = builders.make_policy(cfg, dataset, device)
     loss = builders.make_loss(cfg, policy, dataset.frames[keys.ACTION].shape[-1], bounds, device)
-    if loss.world_model_loss is None:
-        raise ValueError(f"{run_dir}: encoder={cfg.encoder.name} has no world model to render")
     state = load_checkpoint(run_dir / "checkpoints" / "last.pt", device)
     loss.load_state_dict(state["loss"])
     buffer = builders.make_buffer(cfg, dataset, loss, bounds, torch.Generator().manual_seed(seed))
@@ -150,6 +148,8 @@ def main() -> None:
     rows = []
     for run_dir in args.runs:
         cfg, loss, buffer, step = load_run(run_dir, data_root, args.episodes, args.seed)
+        if loss.world_model_loss is None:
+            raise SystemExit(f"{run_dir}: encoder={cfg.encoder.name} has no world model to render")
         grid = None if args.grids is None else args.grids / f"{run_dir.name}.png"
         if grid is not None:
             grid.parent.mkdir(parents=True, exist_ok=True)
