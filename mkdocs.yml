@@ -23,6 +23,7 @@ nav:
   - Transforms: transforms.md
   - Encoders: encoders.md
   - World model: world_model.md
+  - World model validation: world_model_validation.md
   - Policy and losses: policy.md
   - Configuration: config.md
   - Cluster: cluster.md
