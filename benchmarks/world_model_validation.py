@@ -126,11 +126,15 @@ def write_plot(curves: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = sorted({task for task, _ in curves})
+    # One colour per method across the panels.
+    methods = sorted({method for _, method in curves})
+    colours = {method: f"C{i % 10}" for i, method in enumerate(methods)}
     figure, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.4), squeeze=False)
     for axis, task in zip(axes[0], tasks, strict=True):
         for (row_task, method), (steps, means, seeds) in sorted(curves.items()):
             if row_task == task and steps:
-                axis.plot(steps, [100 * m for m in means], marker="o", label=f"{method} ({seeds} seeds)")
+                label = f"{method} ({seeds} seeds)"
+                axis.plot(steps, [100 * m for m in means], marker="o", color=colours[method], label=label)
         axis.set(title=task, xlabel="updates", ylabel="validation success, % (mean)", ylim=(-5, 105))
         axis.grid(alpha=0.3)
         axis.legend(fontsize=8)
