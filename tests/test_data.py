@@ -159,6 +159,13 @@ def test_complete_dataset_without_final_frames_still_trains(lift_demos, tmp_path
         collect_demos("Lift", EPISODES + 1, tmp_path, progress=False, **SETTINGS)
 
 
+def test_collection_stopped_before_its_first_commit_resumes(lift_demos, tmp_path):
+    DemoWriter(tmp_path, lift_demos.config)  # dataset.json written, no episode committed, no index
+    assert not (tmp_path / "index.json").exists()
+    resumed = collect_demos("Lift", 1, tmp_path, progress=False, **SETTINGS)
+    assert len(resumed) == 1 and torch.equal(resumed.episode(0)[ACTION], lift_demos.episode(0)[ACTION])
+
+
 def _committed_episodes(root):
     try:
         return len(json.loads((root / "index.json").read_text())["episodes"])

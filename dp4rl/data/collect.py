@@ -14,6 +14,7 @@ says so.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import time
@@ -26,7 +27,7 @@ from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from dp4rl.data.point_cloud import point_cloud_transform
-from dp4rl.data.storage import CONFIG_FILE, DemoDataset, DemoWriter, _canonical
+from dp4rl.data.storage import CONFIG_FILE, INDEX_FILE, DemoDataset, DemoWriter, _canonical
 from dp4rl.data.workspace import workspace_bounds
 from dp4rl.envs import env_settings, make_env, make_expert, seeded_episodes
 from dp4rl.keys import (
@@ -183,13 +184,15 @@ def _complete_without_final_frames(root, config, num_episodes) -> DemoDataset | 
     (``next_frame_valid``). More episodes cannot be added to it, because the new ones would end
     differently; the writer then refuses it, naming the setting.
     """
-    stored = DemoDataset(root) if (Path(root) / CONFIG_FILE).exists() else None
-    if stored is None or "final_frame" in stored.config:
+    config_path, index_path = Path(root) / CONFIG_FILE, Path(root) / INDEX_FILE
+    if not (config_path.exists() and index_path.exists()):
+        return None  # a new dataset, or one stopped before its first commit: the writer resumes it
+    stored_config = json.loads(config_path.read_text())
+    if stored_config != {key: value for key, value in _canonical(config).items() if key != "final_frame"}:
+        return None  # written with final frames, or with other settings: the writer decides
+    if len(json.loads(index_path.read_text())["episodes"]) < num_episodes:
         return None
-    if stored.config != {key: value for key, value in _canonical(config).items() if key != "final_frame"}:
-        return None
-    if len(stored.episodes) < num_episodes:
-        return None
+    stored = DemoDataset(root)
     logger.warning(
         "%s was collected without final frames: loss_4d skips the last window of each of its %d episodes "
         "(collect into a new root to train on them)", root, len(stored.episodes)
