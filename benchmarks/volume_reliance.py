@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 from common import print_table
-from world_model_renders import load_run
+from world_model_renders import add_heldout_arguments, load_run
 
 from dp4rl import keys
 from dp4rl.policy import Policy
@@ -89,11 +89,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("runs", nargs="+", type=Path, help="recipe run folders")
-    parser.add_argument("--episodes", type=int, default=4, help="held-out expert episodes")
-    parser.add_argument("--windows", type=int, default=64, help="windows per run")
-    parser.add_argument("--seed", type=int, default=200000, help="first held-out episode seed")
-    parser.add_argument("--data", type=Path, help="where the held-out episodes are collected (reused)")
+    add_heldout_arguments(parser, windows=64)
     args = parser.parse_args()
     data_root = args.data or Path(tempfile.mkdtemp(prefix="dp4rl-heldout-"))
     rows = []

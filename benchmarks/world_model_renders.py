@@ -66,6 +66,15 @@ def load_run(run_dir: Path, data_root: Path, episodes: int, seed: int):
     return cfg, loss.eval(), buffer, int(state["step"])
 
 
+def add_heldout_arguments(parser: argparse.ArgumentParser, windows: int) -> None:
+    """The run folders and the held-out windows drawn for them (what :func:`load_run` needs)."""
+    parser.add_argument("runs", nargs="+", type=Path, help="recipe run folders")
+    parser.add_argument("--episodes", type=int, default=4, help="held-out expert episodes")
+    parser.add_argument("--windows", type=int, default=windows, help="windows per run")
+    parser.add_argument("--seed", type=int, default=200000, help="first held-out episode seed")
+    parser.add_argument("--data", type=Path, help="where the held-out episodes are collected (reused)")
+
+
 def surface_depth(rasterizer, depth: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
     """The depth a sensor would report: ``D / alpha`` for the un-normalised ``D``, as is for the expected."""
     if getattr(rasterizer, "depth_mode", "expected") == "accumulated":
@@ -137,11 +146,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("runs", nargs="+", type=Path, help="recipe run folders")
-    parser.add_argument("--episodes", type=int, default=4, help="held-out expert episodes")
-    parser.add_argument("--windows", type=int, default=96, help="windows rendered per run")
-    parser.add_argument("--seed", type=int, default=200000, help="first held-out episode seed")
-    parser.add_argument("--data", type=Path, help="where the held-out episodes are collected (reused)")
+    add_heldout_arguments(parser, windows=96)
     parser.add_argument("--grids", type=Path, help="write <run name>.png, observed vs rendered, here")
     args = parser.parse_args()
     data_root = args.data or Path(tempfile.mkdtemp(prefix="dp4rl-heldout-"))
