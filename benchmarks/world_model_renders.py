@@ -76,7 +76,11 @@ def add_heldout_arguments(parser: argparse.ArgumentParser, windows: int) -> None
 
 
 def surface_depth(rasterizer, depth: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
-    """The depth a sensor would report: ``D / alpha`` for the un-normalised ``D``, as is for the expected."""
+    """The depth a sensor would report: ``D / alpha`` for the un-normalised ``D``, as is for the expected.
+
+    ``GaussianRasterizer.surface_depth``'s rule, written out: the earlier trees this script also measures
+    lack that method (and the oldest the ``depth_mode`` attribute).
+    """
     if getattr(rasterizer, "depth_mode", "expected") == "accumulated":
         return depth / alpha.clamp_min(1e-6)
     return depth

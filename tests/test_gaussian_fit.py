@@ -66,8 +66,7 @@ def frame_metrics(loss: GaussianWorldModelLoss, batch: TensorDict, seed: int = 0
     gaussians, _ = loss.reconstruct(batch, generator=torch.Generator().manual_seed(seed))
     targets = loss.targets(batch, next_frame=False)
     rgb, depth, alpha = loss.rasterizer(gaussians, targets.intrinsics, targets.cam_to_world)
-    if loss.rasterizer.depth_mode == "accumulated":
-        depth = depth / alpha.clamp_min(1e-6)
+    depth = loss.rasterizer.surface_depth(depth, alpha)
     mse = ((rgb - targets.rgb) ** 2)[targets.mask.expand_as(rgb)].mean()
     mask = targets.depth_mask
     return {

@@ -314,10 +314,14 @@ def test_batch_dims_and_background(backend, depth_mode):
 def test_depth_modes_differ_by_the_alpha_normalizer():
     scene = random_scene(60, torch.Generator().manual_seed(10))
     k = intrinsics(16, 16)
-    _, accumulated, alpha = GaussianRasterizer(16, 16)(scene, k, CAMERA)
-    _, expected, _ = GaussianRasterizer(16, 16, depth_mode="expected")(scene, k, CAMERA)
+    raster, expected_raster = GaussianRasterizer(16, 16), GaussianRasterizer(16, 16, depth_mode="expected")
+    _, accumulated, alpha = raster(scene, k, CAMERA)
+    _, expected, _ = expected_raster(scene, k, CAMERA)
     torch.testing.assert_close(accumulated, expected * alpha.clamp_min(1e-6), rtol=1e-12, atol=1e-12)
     assert (accumulated <= expected + 1e-12).all() and (alpha < 0.999).any()
+    # the surface depth is the expected depth, whichever mode rendered it
+    torch.testing.assert_close(raster.surface_depth(accumulated, alpha), expected, rtol=1e-12, atol=1e-12)
+    assert torch.equal(expected_raster.surface_depth(expected, alpha), expected)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -98,10 +98,7 @@ def save_world_model_grid(
         rasterizer = world_model_loss.rasterizer
         rgb, depth, alpha = rasterizer(g, targets.intrinsics, targets.cam_to_world)
         observed = torch.where(targets.depth_mask, targets.depth, far + 1.0)
-        # The surface depth, where the render is opaque: the paper's un-normalised D shades the
-        # silhouette's fading edge as if it were near.
-        if getattr(rasterizer, "depth_mode", "expected") == "accumulated":
-            depth = depth / alpha.clamp_min(1e-6)
+        depth = rasterizer.surface_depth(depth, alpha)  # drawn where the render is opaque
         tiles += [
             targets.rgb,
             rgb,

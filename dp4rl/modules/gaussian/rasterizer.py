@@ -140,6 +140,16 @@ class GaussianRasterizer(nn.Module):
             f"backend={self.backend!r}"
         )
 
+    def surface_depth(self, depth: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+        """The depth a sensor would report, from this rasterizer's ``depth`` and ``alpha`` outputs.
+
+        The un-normalised ``D`` (``depth_mode="accumulated"``) shades a silhouette's fading edge as if it
+        were near; divided by ``max(alpha, eps)`` it is the expected depth, which ``"expected"`` already renders.
+        """
+        if self.depth_mode == "accumulated":
+            return depth / alpha.clamp_min(self.eps)
+        return depth
+
     def backend_for(self, device: torch.device) -> str:
         """The backend that renders tensors on ``device``: ``"numba"``, ``"torch"`` or ``"gsplat"``."""
         if self.backend != "auto":
