@@ -60,10 +60,7 @@ def reliance(policy: Policy, batch, seed: int) -> tuple[float, dict[str, tuple[f
     if keys.VOXEL_GRID in inputs.keys():
         altered["other volume"] = inputs.clone(False).set(keys.VOXEL_GRID, other[keys.VOXEL_GRID])
     altered["other points"] = inputs.clone(False).set(keys.POINT_CLOUD, other[keys.POINT_CLOUD])
-    changes = {}
-    for name, observation in altered.items():
-        changed, changed_chunk = act(observation)
-        changes[name] = (changed, changed_chunk)
+    changes = {name: act(observation) for name, observation in altered.items()}
     if gates:
         saved = [gate.clone() for gate in gates]
         for gate in gates:
