@@ -512,3 +512,35 @@ def test_voxel_encoder_in_bfloat16_autocast_stays_close_to_float32():
     reference, approximate = exact(td.clone())[FEATURE_VOLUME], fast(td.clone())[FEATURE_VOLUME]
     assert approximate.dtype == torch.float32 and not torch.equal(approximate, reference)
     assert (approximate - reference).norm() / reference.norm() < 3e-2
+
+
+def test_voxel_encoder_on_the_last_frame_encodes_only_it_and_every_frame_reads_it():
+    torch.manual_seed(0)
+    config = dict(state_dim=STATE_DIM, voxel_pose=True, global_feature_dim=0, **DP4_CONFIG)
+    every = make_observation_encoder("dp4", n_obs_steps=2, voxel_frames="all", **config)
+    last = make_observation_encoder("dp4", n_obs_steps=2, voxel_frames="last", **config)
+    last.load_state_dict(every.state_dict())
+    _opened(every), _opened(last)
+    data = _observation((4, 2))
+    td = TensorDict({key: data[key] for key in every.in_keys}, batch_size=[4])
+    volumes = every(td.clone())[FEATURE_VOLUME]
+    current = last(td.clone())
+    # one volume per window, the last frame's, the same function as the every-frame encoder's
+    assert current[FEATURE_VOLUME].shape == (4, 1, 16, V, V, V)
+    torch.testing.assert_close(current[FEATURE_VOLUME][:, 0], volumes[:, 1])
+    # the earlier frame's grid and pose no longer matter; the last one's do, through both frames' points
+    earlier = td.clone()
+    earlier[VOXEL_GRID][:, 0] = torch.rand(4, 10, V, V, V)
+    earlier[AGENT_POS][:, 0] += 1.0
+    moved = td.clone()
+    moved[VOXEL_GRID][:, 1] = torch.rand(4, 10, V, V, V)
+    condition = current[CONDITION]
+    unchanged = last(earlier)[CONDITION]  # frame-major: [local_feat, state_feat] of frame 0, then of frame 1
+    torch.testing.assert_close(unchanged[:, :64], condition[:, :64])
+    torch.testing.assert_close(unchanged[:, 128:], condition[:, 128:])
+    changed = (last(moved)[CONDITION] - condition).abs().unflatten(-1, (2, -1))
+    assert changed[:, 0, :64].max() > 1e-4 and changed[:, 1, :64].max() > 1e-4  # both frames' local_feat
+    with pytest.raises(ValueError, match="voxel_frames='last' needs a frame axis"):
+        GlobalVoxelEncoder(voxel_frames="last")(TensorDict({VOXEL_GRID: torch.rand(2, 10, V, V, V)}, [2]))
+    with pytest.raises(ValueError, match="voxel_frames: expected one of"):
+        GlobalVoxelEncoder(voxel_frames="first")

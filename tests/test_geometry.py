@@ -222,3 +222,21 @@ def test_quaternions_match_rotation_matrices():
     quarter = torch.tensor([math.cos(math.pi / 4), 0, 0, math.sin(math.pi / 4)], dtype=torch.float64)
     assert torch.allclose(quat_to_rotmat(quarter) @ torch.tensor([1.0, 0, 0], dtype=torch.float64),
                           torch.tensor([0.0, 1.0, 0], dtype=torch.float64), atol=1e-12)
+
+
+def test_trilinear_sample_broadcasts_a_shared_volume_over_point_sets():
+    g = torch.Generator().manual_seed(2)
+    volume = torch.randn(3, 1, 4, 8, 8, 8, generator=g, requires_grad=True)
+    points = torch.rand(3, 2, 20, 3, generator=g) * 0.8 - torch.tensor([0.4, 0.4, -0.1])
+    shared = trilinear_sample(volume, points, BOUNDS)
+    # the same as sampling a copy of the volume for every point set, gradients summed into the one volume
+    copied = volume.detach().expand(3, 2, 4, 8, 8, 8).contiguous().requires_grad_()
+    reference = trilinear_sample(copied, points, BOUNDS)
+    torch.testing.assert_close(shared, reference, rtol=0, atol=0)
+    shared.square().sum().backward()
+    reference.square().sum().backward()
+    torch.testing.assert_close(volume.grad, copied.grad.sum(1, keepdim=True))
+    with pytest.raises(ValueError, match=r"batch dims \[3, 2\] must equal the points' \[3, 1\]"):
+        trilinear_sample(copied, points[:, :1], BOUNDS)
+    with pytest.raises(ValueError, match="batch dims"):
+        trilinear_sample(volume[:, 0], points, BOUNDS)

@@ -123,10 +123,25 @@ def trilinear_sample(
     """Samples a ``[..., C, V, V, V]`` volume at world points ``[..., N, 3]`` -> ``[..., N, C]``.
 
     Values are interpolated between voxel centres; points outside ``bounds`` read zeros. The batch
-    dims of ``volume`` and ``points`` must match. Differentiable w.r.t. both.
+    dims of ``volume`` and ``points`` must match, except that trailing batch dims of ``volume`` may be
+    1: one volume is then read by all those point sets (``[B, 1, C, V, V, V]`` by ``[B, To, N, 3]``)
+    without being copied. Differentiable w.r.t. both.
     """
-    batch_shape, channels = volume.shape[:-4], volume.shape[-4]
-    num_points = points.shape[-2]
+    volume_batch, point_batch = volume.shape[:-4], points.shape[:-2]
+    channels, num_points = volume.shape[-4], points.shape[-2]
+    if volume_batch != point_batch:
+        leading = next(
+            (i for i, (v, p) in enumerate(zip(volume_batch, point_batch, strict=False)) if v != p),
+            len(volume_batch),
+        )
+        if len(volume_batch) != len(point_batch) or any(size != 1 for size in volume_batch[leading:]):
+            raise ValueError(
+                f"trilinear_sample: the volume's batch dims {list(volume_batch)} must equal the points' "
+                f"{list(point_batch)} or be 1 in trailing dims"
+            )
+        # The point sets sharing a volume become one longer set.
+        sampled = trilinear_sample(volume, points.reshape(*volume_batch, -1, 3), bounds)
+        return sampled.reshape(*point_batch, num_points, channels)
     # A tensor box was checked where it was made; checking it again would sync a GPU on every call.
     box = (
         bounds
@@ -143,4 +158,4 @@ def trilinear_sample(
         padding_mode="zeros",
         align_corners=False,
     )
-    return sampled.reshape(*batch_shape, channels, num_points).transpose(-1, -2)
+    return sampled.reshape(*volume_batch, channels, num_points).transpose(-1, -2)

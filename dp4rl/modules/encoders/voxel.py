@@ -17,6 +17,7 @@ from dp4rl.keys import AGENT_POS, FEATURE_VOLUME, GLOBAL_FEAT, VOXEL_GRID
 __all__ = ["GlobalVoxelEncoder"]
 
 _NORMS = ("group", "batch")
+_FRAMES = ("all", "last")
 
 
 def _norm(kind: str, channels: int, group_channels: int) -> nn.Module:
@@ -63,6 +64,13 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
     the tensordict holds it, normalized by the recipe) goes through ``Linear(state_dim -> width)`` and
     is added to every voxel of the coarsest stage, where it costs ``(V/8)^3`` additions.
 
+    With ``voxel_frames="last"`` only the last observed frame of a ``[..., To, 10, V, V, V]`` history is
+    encoded: the volume is ``[..., 1, C, V, V, V]``, which every frame's points sample
+    (:func:`~dp4rl.geometry.trilinear_sample` broadcasts it), and the pooled feature is repeated over
+    the ``To`` frames. The world model reads the last frame's volume either way, so this halves the 3D
+    UNet's cost at ``To = 2`` and leaves what the world model supervises unchanged; the earlier frames'
+    points then read the current scene rather than their own.
+
     ``V`` must be divisible by 8 so that the three halvings and doublings land on the same sizes.
 
     The paper uses InPlaceABN; here ``voxel_norm`` is ``"group"`` (``GroupNorm`` with ``voxel_group_channels``
@@ -91,6 +99,8 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
             oneDNN's bf16 3D convolutions are fast); the volume comes out in float32. Off by default:
             it changes the numbers (relative error ~5e-3) and has not been checked on the policy's
             success.
+        voxel_frames (str, optional): ``"all"`` encodes every observed frame, ``"last"`` only the last
+            one (the input then needs its frame axis). Defaults to ``"all"``.
         state_dim (int, optional): the size of ``agent_pos``; needed with ``voxel_pose``.
         in_keys (sequence of NestedKey, optional): the grid, then the state with ``voxel_pose``.
             Defaults to ``[VOXEL_GRID]`` or ``[VOXEL_GRID, AGENT_POS]``.
@@ -115,6 +125,10 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         >>> posed = GlobalVoxelEncoder(global_feature_dim=0, voxel_pose=True, state_dim=9)
         >>> posed.in_keys, posed.out_keys, posed.out_dim
         (['voxel_grid', 'agent_pos'], ['feature_volume'], 0)
+        >>> current = GlobalVoxelEncoder(voxel_resolution=16, voxel_frames="last")
+        >>> td = current(TensorDict(voxel_grid=torch.rand(4, 2, 10, 16, 16, 16), batch_size=[4]))
+        >>> td["feature_volume"].shape, td["global_feat"].shape
+        (torch.Size([4, 1, 64, 16, 16, 16]), torch.Size([4, 2, 64]))
     """
 
     #: Three stride-2 stages: every spatial size must be a multiple of this.
@@ -132,6 +146,7 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         voxel_pose: bool = False,
         state_dim: int | None = None,
         voxel_bf16: bool = False,
+        voxel_frames: str = "all",
         *,
         in_keys: Sequence | None = None,
         out_keys: Sequence | None = None,
@@ -147,6 +162,8 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
             raise ValueError(
                 f"voxel_resolution: expected a positive multiple of {self.size_multiple}, got {voxel_resolution}"
             )
+        if voxel_frames not in _FRAMES:
+            raise ValueError(f"voxel_frames: expected one of {_FRAMES}, got {voxel_frames!r}")
         if voxel_pose and not state_dim:
             raise ValueError("GlobalVoxelEncoder: voxel_pose=True needs state_dim")
         if global_feature_dim < 0:
@@ -166,6 +183,7 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         self.out_dim = global_feature_dim
         self.voxel_norm = voxel_norm
         self.voxel_bf16 = bool(voxel_bf16)
+        self.voxel_frames = voxel_frames
         conv = functools.partial(_conv_block, norm=voxel_norm, group_channels=voxel_group_channels)
         up = functools.partial(_up_block, norm=voxel_norm, group_channels=voxel_group_channels)
         c0, c1, c2, c3 = unet_channels
@@ -203,20 +221,28 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         grid = tensordict.get(self.in_keys[0])
         self._check(grid)
+        pose = tensordict.get(self.in_keys[1]) if self.pose_projection is not None else None
+        frames_shape = grid.shape[:-4]
+        if self.voxel_frames == "last":
+            if grid.ndim < 6:
+                raise ValueError(
+                    f"{self.in_keys[0]!r}: voxel_frames='last' needs a frame axis, shape [..., To, "
+                    f"{self.voxel_channels}, V, V, V], got {list(grid.shape)}"
+                )
+            grid = grid[..., -1:, :, :, :, :]
+            pose = None if pose is None else pose[..., -1:, :]
         batch_shape = grid.shape[:-4]
         flat = grid.reshape(-1, *grid.shape[-4:])
-        pose = None
-        if self.pose_projection is not None:
-            pose = tensordict.get(self.in_keys[1]).reshape(flat.shape[0], -1)
+        if pose is not None:
+            pose = pose.reshape(flat.shape[0], -1)
         with torch.autocast(grid.device.type, dtype=torch.bfloat16, enabled=self.voxel_bf16):
             volume = self._unet(flat, pose).float()
         tensordict.set(self.out_keys_source[0], volume.reshape(*batch_shape, *volume.shape[1:]))
         if self.global_projection is not None:
             # max's backward scatters into one voxel per channel; amax's compares the whole volume again.
             pooled = volume.flatten(2).max(dim=-1).values
-            tensordict.set(
-                self.out_keys_source[1], self.global_projection(pooled).reshape(*batch_shape, self.out_dim)
-            )
+            feature = self.global_projection(pooled).reshape(*batch_shape, self.out_dim)
+            tensordict.set(self.out_keys_source[1], feature.expand(*frames_shape, self.out_dim))
         return tensordict
 
     def _unet(self, grid: torch.Tensor, pose: torch.Tensor | None) -> torch.Tensor:
