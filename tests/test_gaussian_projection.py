@@ -76,3 +76,63 @@ def test_isotropic_gaussian_on_axis():
     variance = (f * s / z) ** 2 + 0.3
     torch.testing.assert_close(proj.means2d, torch.tensor([[32.0, 24.0]]))
     torch.testing.assert_close(proj.conics, torch.tensor([[1 / variance, 0.0, 1 / variance]]))
+
+
+def _with_degenerate_gaussians(means, quats, scales):
+    """``scene()`` plus a zero scale, a zero quaternion, one behind the camera and one far off-screen."""
+    means, quats, scales = means.clone(), quats.clone(), scales.clone()
+    scales[0] = 0.0
+    quats[1] = 0.0
+    means[2] = torch.tensor([0.0, 0.0, -1.0], dtype=means.dtype)
+    means[3] = torch.tensor([40.0, -30.0, 2.0], dtype=means.dtype)
+    return means, quats, scales
+
+
+def _projection_gradients(fn, means, quats, scales, world_to_cam, k, upstream):
+    leaves = [t.detach().requires_grad_() for t in (means, quats, scales)]
+    proj = fn(*leaves, world_to_cam, k, 84, 60)
+    loss = sum((out * g).sum() for out, g in zip((proj.means2d, proj.conics, proj.depths), upstream, strict=True))
+    return proj, torch.autograd.grad(loss, leaves)
+
+
+def test_compiled_projection_backward_equals_autograd():
+    from dp4rl.modules.gaussian.numba_projection import project
+
+    means, quats, scales, world_to_cam, k = scene(seed=2)
+    means, quats, scales = _with_degenerate_gaussians(means, quats, scales)
+    gen = torch.Generator().manual_seed(3)
+    upstream = [torch.randn(len(means), n, generator=gen, dtype=torch.float64) for n in (2, 3)]
+    upstream.append(torch.randn(len(means), generator=gen, dtype=torch.float64))
+    reference, expected = _projection_gradients(project_gaussians, means, quats, scales, world_to_cam, k, upstream)
+    # float64: the same outputs bit for bit (it is the same forward), the same gradients to rounding
+    proj, grads = _projection_gradients(project, means, quats, scales, world_to_cam, k, upstream)
+    for ours, theirs in zip(proj, reference, strict=True):
+        assert torch.equal(ours, theirs)
+    for ours, theirs in zip(grads, expected, strict=True):
+        assert bool(torch.isfinite(ours).all())
+        torch.testing.assert_close(ours, theirs, rtol=1e-9, atol=1e-9 * float(theirs.abs().max()))
+    # float32 inputs: float64 arithmetic inside, so within float32 rounding of the float64 gradients
+    single = [t.float() for t in (means, quats, scales, world_to_cam, k)]
+    _, grads32 = _projection_gradients(project, *single, [g.float() for g in upstream])
+    _, expected32 = _projection_gradients(project_gaussians, *(t.double() for t in single), upstream)
+    for ours, theirs in zip(grads32, expected32, strict=True):
+        assert ours.dtype == torch.float32
+        torch.testing.assert_close(ours.double(), theirs, rtol=1e-5, atol=1e-6 * float(theirs.abs().max()))
+
+
+def test_compiled_projection_passes_gradcheck_over_batched_cameras():
+    from dp4rl.modules.gaussian.numba_projection import project
+
+    means, quats, scales, world_to_cam, k = scene(num=12, seed=4)
+    batch = [t.expand(2, *t.shape).clone() for t in (means, quats, scales)]
+    cameras = world_to_cam.expand(2, 4, 4).clone()
+    cameras[1, :3, 3] += torch.tensor([0.05, 0.0, 0.2], dtype=torch.float64)
+    inputs = [t.requires_grad_() for t in batch]
+
+    def outputs(*gaussians):
+        proj = project(*gaussians, cameras, k.expand(2, 3, 3), 84, 60)
+        return proj.means2d, proj.conics, proj.depths
+
+    assert torch.autograd.gradcheck(outputs, inputs)
+    with pytest.raises(ValueError, match="the cameras get no gradient here"):
+        project(*batch, cameras.requires_grad_(), k.expand(2, 3, 3), 84, 60)

@@ -3,8 +3,9 @@
 Rendering works on sparse (Gaussian, pixel) pairs, so its cost grows with the number of pairs, not
 with ``G x H x W``:
 
-1. EWA-project every Gaussian (:func:`~dp4rl.modules.gaussian.projection.project_gaussians`, torch
-   autograd).
+1. EWA-project every Gaussian (:func:`~dp4rl.modules.gaussian.projection.project_gaussians`; the
+   ``"numba"`` backend takes its gradient in one compiled loop,
+   :func:`~dp4rl.modules.gaussian.numba_projection.project`, instead of autograd through its small ops).
 2. Without gradient, per Gaussian (:func:`_footprints`): its pixel box, the largest
    ``sigma = d^T conic d / 2`` it draws, and its depth rank. The numba and torch backends both read
    these, so they draw exactly the same pairs.
@@ -196,7 +197,12 @@ class GaussianRasterizer(nn.Module):
         backend: str,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The numba or torch renderer over a flat batch ``[B, G]`` (see the module docstring)."""
-        proj = project_gaussians(
+        if backend == "numba" and not (world_to_cam.requires_grad or k.requires_grad):
+            # Imported on first use: numba costs ~0.5 s to import, and CUDA-only runs never need it.
+            from dp4rl.modules.gaussian.numba_projection import project
+        else:
+            project = project_gaussians
+        proj = project(
             gaussians.means,
             gaussians.quats,
             gaussians.scales,
@@ -211,7 +217,6 @@ class GaussianRasterizer(nn.Module):
         opacities, colors = gaussians.opacities[..., 0].to(dtype), gaussians.colors.to(dtype)
         footprints = _footprints(proj, opacities.detach(), self.width, self.height, self.alpha_min)
         if backend == "numba":
-            # Imported on first use: numba costs ~0.5 s to import, and CUDA-only runs never need it.
             from dp4rl.modules.gaussian.numba_compositing import composite
         else:
             composite = _composite_torch

@@ -1,0 +1,249 @@
+"""The EWA projection with a compiled backward pass: the ``"numba"`` backend's step 1.
+
+:func:`project` returns exactly what :func:`~dp4rl.modules.gaussian.projection.project_gaussians`
+returns (its forward *is* that function, run without recording a graph), but its gradient is one
+numba loop over the Gaussians instead of autograd through the ~50 small tensor operations of the
+projection: on a CPU those cost far more in per-operation overhead than in arithmetic at a few
+thousand Gaussians. The loop recomputes each Gaussian's projection in float64 from the inputs and
+applies the chain rule by hand, from the conic and the screen position back to the world centre,
+the quaternion and the scales. The cameras (``world_to_cam``, ``intrinsics``) get no gradient.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+import torch
+
+from dp4rl.modules.gaussian.projection import ProjectedGaussians, project_gaussians
+
+__all__ = ["project"]
+
+_QUAT_EPS = 1e-12  # quat_normalize's floor
+_DET_MIN = 1e-10  # project_gaussians' floor of the 2D covariance's determinant
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _matmul(a, b, out, transpose_a=False, transpose_b=False):
+    """``out = op(a) @ op(b)`` for 3 x 3 arrays (numba's ``@`` would need SciPy's BLAS)."""
+    for i in range(3):
+        for j in range(3):
+            total = 0.0
+            for k in range(3):
+                total += (a[k, i] if transpose_a else a[i, k]) * (b[j, k] if transpose_b else b[k, j])
+            out[i, j] = total
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _backward_kernel(means, quats, scales, world_to_cam, intrinsics, grad_means2d, grad_conics, grad_depths,
+                     width, height, near, eps2d, grad_means, grad_quats, grad_scales):
+    batch, num = means.shape[0], means.shape[1]
+    rq = np.empty((3, 3))
+    m = np.empty((3, 3))
+    sigma = np.empty((3, 3))
+    cov = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    g_cov = np.empty((3, 3))
+    g_sigma = np.empty((3, 3))
+    g_m = np.empty((3, 3))
+    for b in range(batch):
+        r = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                r[i, j] = world_to_cam[b, i, j]
+        fx, fy = np.float64(intrinsics[b, 0, 0]), np.float64(intrinsics[b, 1, 1])
+        cx, cy = np.float64(intrinsics[b, 0, 2]), np.float64(intrinsics[b, 1, 2])
+        lim_x_pos = (width - cx) / fx + 0.15 * width / fx
+        lim_x_neg = cx / fx + 0.15 * width / fx
+        lim_y_pos = (height - cy) / fy + 0.15 * height / fy
+        lim_y_neg = cy / fy + 0.15 * height / fy
+        for g in range(num):
+            # --- the forward quantities the chain rule needs ---
+            q0, q1 = np.float64(quats[b, g, 0]), np.float64(quats[b, g, 1])
+            q2, q3 = np.float64(quats[b, g, 2]), np.float64(quats[b, g, 3])
+            q_norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+            q_scale = max(q_norm, _QUAT_EPS)
+            w, x, y, z = q0 / q_scale, q1 / q_scale, q2 / q_scale, q3 / q_scale
+            rq[0, 0], rq[0, 1], rq[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+            rq[1, 0], rq[1, 1], rq[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+            rq[2, 0], rq[2, 1], rq[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+            for i in range(3):
+                for j in range(3):
+                    m[i, j] = rq[i, j] * np.float64(scales[b, g, j])
+            _matmul(m, m, sigma, transpose_b=True)
+            _matmul(r, sigma, tmp)
+            _matmul(tmp, r, cov, transpose_b=True)  # the camera-frame covariance
+            px, py, pz = np.float64(means[b, g, 0]), np.float64(means[b, g, 1]), np.float64(means[b, g, 2])
+            mx = r[0, 0] * px + r[0, 1] * py + r[0, 2] * pz + np.float64(world_to_cam[b, 0, 3])
+            my = r[1, 0] * px + r[1, 1] * py + r[1, 2] * pz + np.float64(world_to_cam[b, 1, 3])
+            mz = r[2, 0] * px + r[2, 1] * py + r[2, 2] * pz + np.float64(world_to_cam[b, 2, 3])
+            visible = mz > near
+            zz = mz if visible else 1.0
+            rx, ry = mx / zz, my / zz
+            cx_ = max(min(rx, lim_x_pos), -lim_x_neg)
+            cy_ = max(min(ry, lim_y_pos), -lim_y_neg)
+            tx, ty = zz * cx_, zz * cy_
+            j00, j02 = fx / zz, -fx * tx / (zz * zz)
+            j11, j12 = fy / zz, -fy * ty / (zz * zz)
+            # P = J cov (2 x 3), cov2d = P J^T
+            p00 = j00 * cov[0, 0] + j02 * cov[2, 0]
+            p01 = j00 * cov[0, 1] + j02 * cov[2, 1]
+            p02 = j00 * cov[0, 2] + j02 * cov[2, 2]
+            p10 = j11 * cov[1, 0] + j12 * cov[2, 0]
+            p11 = j11 * cov[1, 1] + j12 * cov[2, 1]
+            p12 = j11 * cov[1, 2] + j12 * cov[2, 2]
+            a = p00 * j00 + p02 * j02 + eps2d
+            bb = 0.5 * ((p01 * j11 + p02 * j12) + (p10 * j00 + p12 * j02))
+            c = p11 * j11 + p12 * j12 + eps2d
+            det_raw = a * c - bb * bb
+            det = max(det_raw, _DET_MIN)
+
+            # --- conics (c, -b, a) / det -> a, b, c ---
+            g_ca, g_cb, g_cc = np.float64(grad_conics[b, g, 0]), np.float64(grad_conics[b, g, 1]), np.float64(grad_conics[b, g, 2])
+            g_a, g_b, g_c = g_cc / det, -g_cb / det, g_ca / det
+            if det_raw >= _DET_MIN:
+                g_det = -(g_ca * c - g_cb * bb + g_cc * a) / (det * det)
+                g_a += g_det * c
+                g_b -= 2.0 * g_det * bb
+                g_c += g_det * a
+            # --- cov2d = J cov J^T: G2 = [[g_a, g_b / 2], [g_b / 2, g_c]] ---
+            h = 0.5 * g_b
+            # d J = 2 G2 J cov = 2 G2 P (the four entries J depends on)
+            g_j00 = 2.0 * (g_a * p00 + h * p10)
+            g_j02 = 2.0 * (g_a * p02 + h * p12)
+            g_j11 = 2.0 * (h * p01 + g_c * p11)
+            g_j12 = 2.0 * (h * p02 + g_c * p12)
+            # d cov = J^T G2 J, with Q = G2 J
+            q00, q01, q02 = g_a * j00, h * j11, g_a * j02 + h * j12
+            q10, q11, q12 = h * j00, g_c * j11, h * j02 + g_c * j12
+            g_cov[0, 0], g_cov[0, 1], g_cov[0, 2] = j00 * q00, j00 * q01, j00 * q02
+            g_cov[1, 0], g_cov[1, 1], g_cov[1, 2] = j11 * q10, j11 * q11, j11 * q12
+            g_cov[2, 0] = j02 * q00 + j12 * q10
+            g_cov[2, 1] = j02 * q01 + j12 * q11
+            g_cov[2, 2] = j02 * q02 + j12 * q12
+            # --- cov = R sigma R^T, sigma = M M^T, M = Rq diag(s) ---
+            _matmul(r, g_cov, tmp, transpose_a=True)
+            _matmul(tmp, r, g_sigma)
+            for i in range(3):
+                for j in range(i):
+                    symmetric = g_sigma[i, j] + g_sigma[j, i]
+                    g_sigma[i, j] = g_sigma[j, i] = symmetric
+                g_sigma[i, i] *= 2.0
+            _matmul(g_sigma, m, g_m)
+            g_r00 = g_r01 = g_r02 = g_r10 = g_r11 = g_r12 = g_r20 = g_r21 = g_r22 = 0.0
+            for j in range(3):
+                s_j = np.float64(scales[b, g, j])
+                grad_scales[b, g, j] = g_m[0, j] * rq[0, j] + g_m[1, j] * rq[1, j] + g_m[2, j] * rq[2, j]
+                if j == 0:
+                    g_r00, g_r10, g_r20 = g_m[0, 0] * s_j, g_m[1, 0] * s_j, g_m[2, 0] * s_j
+                elif j == 1:
+                    g_r01, g_r11, g_r21 = g_m[0, 1] * s_j, g_m[1, 1] * s_j, g_m[2, 1] * s_j
+                else:
+                    g_r02, g_r12, g_r22 = g_m[0, 2] * s_j, g_m[1, 2] * s_j, g_m[2, 2] * s_j
+            # rotation matrix -> the normalized quaternion -> the raw one
+            g_w = 2.0 * (-z * g_r01 + y * g_r02 + z * g_r10 - x * g_r12 - y * g_r20 + x * g_r21)
+            g_x = 2.0 * (y * g_r01 + z * g_r02 + y * g_r10 - 2 * x * g_r11 - w * g_r12 + z * g_r20 + w * g_r21
+                         - 2 * x * g_r22)
+            g_y = 2.0 * (-2 * y * g_r00 + x * g_r01 + w * g_r02 + x * g_r10 + z * g_r12 - w * g_r20 + z * g_r21
+                         - 2 * y * g_r22)
+            g_z = 2.0 * (-2 * z * g_r00 - w * g_r01 + x * g_r02 + w * g_r10 - 2 * z * g_r11 + y * g_r12
+                         + x * g_r20 + y * g_r21)
+            if q_norm >= _QUAT_EPS:
+                along = w * g_w + x * g_x + y * g_y + z * g_z
+                g_w, g_x, g_y, g_z = g_w - w * along, g_x - x * along, g_y - y * along, g_z - z * along
+            grad_quats[b, g, 0], grad_quats[b, g, 1] = g_w / q_scale, g_x / q_scale
+            grad_quats[b, g, 2], grad_quats[b, g, 3] = g_y / q_scale, g_z / q_scale
+
+            # --- J and the screen position -> the camera-frame centre ---
+            g_zz = (-fx * g_j00 + 2.0 * fx * tx * g_j02 / zz - fy * g_j11 + 2.0 * fy * ty * g_j12 / zz) / (zz * zz)
+            g_tx, g_ty = -fx * g_j02 / (zz * zz), -fy * g_j12 / (zz * zz)
+            g_mx, g_my = 0.0, 0.0
+            # t = z clamp(m / z): inside the clamp t = m; outside, t = z * limit.
+            g_zz += g_tx * cx_ + g_ty * cy_
+            if -lim_x_neg < rx < lim_x_pos:
+                g_mx += g_tx
+                g_zz -= g_tx * rx
+            if -lim_y_neg < ry < lim_y_pos:
+                g_my += g_ty
+                g_zz -= g_ty * ry
+            g_u, g_v = np.float64(grad_means2d[b, g, 0]), np.float64(grad_means2d[b, g, 1])
+            g_mx += g_u * fx / zz
+            g_my += g_v * fy / zz
+            g_zz -= (g_u * fx * mx + g_v * fy * my) / (zz * zz)
+            g_mz = np.float64(grad_depths[b, g]) + (g_zz if visible else 0.0)
+            for k in range(3):
+                grad_means[b, g, k] = r[0, k] * g_mx + r[1, k] * g_my + r[2, k] * g_mz
+
+
+class _Project(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means, quats, scales, world_to_cam, intrinsics, width, height, near, eps2d):
+        ctx.save_for_backward(means, quats, scales, world_to_cam, intrinsics)
+        ctx.size = (width, height, near, eps2d)
+        proj = project_gaussians(means, quats, scales, world_to_cam, intrinsics, width, height, near=near,
+                                 eps2d=eps2d)
+        ctx.mark_non_differentiable(proj.radii, proj.visible)
+        return tuple(proj)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_means2d, grad_conics, _grad_radii, grad_depths, _grad_visible):
+        means, quats, scales, world_to_cam, intrinsics = ctx.saved_tensors
+        width, height, near, eps2d = ctx.size
+        batch_shape = means.shape[:-2]
+        num = means.shape[-2]
+
+        def flat(t, trailing):
+            return t.detach().reshape(-1, *trailing).contiguous().numpy()
+
+        outputs = [np.zeros((int(np.prod(batch_shape, dtype=np.int64)), num, k)) for k in (3, 4, 3)]
+        _backward_kernel(
+            flat(means, (num, 3)), flat(quats, (num, 4)), flat(scales, (num, 3)),
+            flat(world_to_cam.expand(*batch_shape, 4, 4), (4, 4)), flat(intrinsics.expand(*batch_shape, 3, 3), (3, 3)),
+            flat(grad_means2d, (num, 2)), flat(grad_conics, (num, 3)), flat(grad_depths, (num,)),
+            float(width), float(height), float(near), float(eps2d), *outputs,
+        )  # fmt: skip
+        grads = [torch.from_numpy(out).to(means.dtype).reshape(*batch_shape, num, -1) for out in outputs]
+        return (*grads, None, None, None, None, None, None)
+
+
+def project(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    world_to_cam: torch.Tensor,
+    intrinsics: torch.Tensor,
+    width: int,
+    height: int,
+    *,
+    near: float = 0.01,
+    eps2d: float = 0.3,
+) -> ProjectedGaussians:
+    """:func:`~dp4rl.modules.gaussian.projection.project_gaussians` with the compiled backward pass.
+
+    Same arguments and outputs; CPU tensors of one dtype, with the cameras broadcastable to the
+    Gaussians' batch dims (``world_to_cam [..., 4, 4]``, ``intrinsics [..., 3, 3]``). Gradients reach
+    ``means``, ``quats`` and ``scales``; where a camera itself requires a gradient, use
+    ``project_gaussians``.
+
+    Examples:
+        >>> import torch
+        >>> from dp4rl.modules.gaussian.projection import project_gaussians
+        >>> means = torch.tensor([[[0.1, -0.05, 1.0]]], dtype=torch.float64, requires_grad=True)
+        >>> quats = torch.tensor([[[1.0, 0.2, 0.0, 0.1]]], dtype=torch.float64, requires_grad=True)
+        >>> scales = torch.tensor([[[0.02, 0.03, 0.01]]], dtype=torch.float64, requires_grad=True)
+        >>> k = torch.tensor([[[40.0, 0.0, 16.0], [0.0, 40.0, 16.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+        >>> pose = torch.eye(4, dtype=torch.float64)[None]
+        >>> fast = project(means, quats, scales, pose, k, 32, 32)
+        >>> fast.conics.sum().backward()
+        >>> reference = project_gaussians(means, quats, scales, pose, k, 32, 32)
+        >>> torch.autograd.grad(reference.conics.sum(), means)[0].allclose(means.grad)
+        True
+    """
+    if world_to_cam.requires_grad or intrinsics.requires_grad:
+        raise ValueError("project: the cameras get no gradient here; use project_gaussians")
+    return ProjectedGaussians(
+        *_Project.apply(means, quats, scales, world_to_cam, intrinsics, width, height, near, eps2d)
+    )
