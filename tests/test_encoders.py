@@ -540,7 +540,11 @@ def test_voxel_encoder_on_the_last_frame_encodes_only_it_and_every_frame_reads_i
     torch.testing.assert_close(unchanged[:, 128:], condition[:, 128:])
     changed = (last(moved)[CONDITION] - condition).abs().unflatten(-1, (2, -1))
     assert changed[:, 0, :64].max() > 1e-4 and changed[:, 1, :64].max() > 1e-4  # both frames' local_feat
+    # an unbatched window [To, ...], as an env step gives it, is read the same way
+    single = last(td[0].clone())
+    torch.testing.assert_close(single[CONDITION], condition[0])
+    assert single[FEATURE_VOLUME].shape == (1, 16, V, V, V)
     with pytest.raises(ValueError, match="voxel_frames='last' needs a frame axis"):
-        GlobalVoxelEncoder(voxel_frames="last")(TensorDict({VOXEL_GRID: torch.rand(2, 10, V, V, V)}, [2]))
+        GlobalVoxelEncoder(voxel_frames="last")(TensorDict({VOXEL_GRID: torch.rand(10, V, V, V)}, []))
     with pytest.raises(ValueError, match="voxel_frames: expected one of"):
         GlobalVoxelEncoder(voxel_frames="first")

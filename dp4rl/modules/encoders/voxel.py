@@ -224,7 +224,7 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         pose = tensordict.get(self.in_keys[1]) if self.pose_projection is not None else None
         frames_shape = grid.shape[:-4]
         if self.voxel_frames == "last":
-            if grid.ndim < 6:
+            if grid.ndim < 5:
                 raise ValueError(
                     f"{self.in_keys[0]!r}: voxel_frames='last' needs a frame axis, shape [..., To, "
                     f"{self.voxel_channels}, V, V, V], got {list(grid.shape)}"
