@@ -17,7 +17,7 @@ encoder:
   global_feature_dim: 0   # no pooled volume summary in the condition: the point encoder samples the volume
   volume_channels: 64
   voxel_bf16: false       # bfloat16 autocast for the 3D UNet (opt-in, docs/config.md)
-  voxel_frames: all       # the 3D UNet encodes every observed frame ("last": only the current one)
+  voxel_frames: all       # the 3D UNet encodes every observed frame
   image_crop_size: 76     # encoder=dp: Diffusion Policy's random 84 -> 76 crop (the centre at evaluation)
 unet:
   down_dims: [512, 1024, 2048]

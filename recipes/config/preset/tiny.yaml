@@ -17,7 +17,7 @@ encoder:
   global_feature_dim: 0   # no pooled volume summary in the condition: the point encoder samples the volume
   volume_channels: 16
   voxel_bf16: false       # bfloat16 autocast for the 3D UNet (opt-in, docs/config.md)
-  voxel_frames: all       # the 3D UNet encodes every observed frame ("last": only the current one)
+  voxel_frames: last      # the 3D UNet encodes the current frame only; both frames' points sample it (docs/config.md)
   image_crop_size: 28     # encoder=dp: a random 32 -> 28 crop (the centre at evaluation)
 unet:
   down_dims: [16, 32]
