@@ -95,7 +95,7 @@ def _projection_gradients(fn, means, quats, scales, world_to_cam, k, upstream):
     return proj, torch.autograd.grad(loss, leaves)
 
 
-def test_compiled_projection_backward_equals_autograd():
+def test_compiled_projection_equals_the_torch_one_and_its_autograd():
     from dp4rl.modules.gaussian.numba_projection import project
 
     means, quats, scales, world_to_cam, k = scene(seed=2)
@@ -104,17 +104,22 @@ def test_compiled_projection_backward_equals_autograd():
     upstream = [torch.randn(len(means), n, generator=gen, dtype=torch.float64) for n in (2, 3)]
     upstream.append(torch.randn(len(means), generator=gen, dtype=torch.float64))
     reference, expected = _projection_gradients(project_gaussians, means, quats, scales, world_to_cam, k, upstream)
-    # float64: the same outputs bit for bit (it is the same forward), the same gradients to rounding
+    # float64: the same outputs and gradients to rounding
     proj, grads = _projection_gradients(project, means, quats, scales, world_to_cam, k, upstream)
-    for ours, theirs in zip(proj, reference, strict=True):
-        assert torch.equal(ours, theirs)
+    assert torch.equal(proj.visible, reference.visible)
+    for ours, theirs in zip(proj[:4], reference[:4], strict=True):
+        assert ours.dtype == torch.float64
+        torch.testing.assert_close(ours, theirs, rtol=1e-12, atol=1e-12 * float(theirs.detach().abs().max()))
     for ours, theirs in zip(grads, expected, strict=True):
         assert bool(torch.isfinite(ours).all())
         torch.testing.assert_close(ours, theirs, rtol=1e-9, atol=1e-9 * float(theirs.abs().max()))
     # float32 inputs: float64 arithmetic inside, so within float32 rounding of the float64 gradients
     single = [t.float() for t in (means, quats, scales, world_to_cam, k)]
-    _, grads32 = _projection_gradients(project, *single, [g.float() for g in upstream])
-    _, expected32 = _projection_gradients(project_gaussians, *(t.double() for t in single), upstream)
+    proj32, grads32 = _projection_gradients(project, *single, [g.float() for g in upstream])
+    reference32, expected32 = _projection_gradients(project_gaussians, *(t.double() for t in single), upstream)
+    for ours, theirs in zip(proj32[:4], reference32[:4], strict=True):
+        assert ours.dtype == torch.float32
+        torch.testing.assert_close(ours.double(), theirs, rtol=1e-6, atol=1e-7 * float(theirs.detach().abs().max()))
     for ours, theirs in zip(grads32, expected32, strict=True):
         assert ours.dtype == torch.float32
         torch.testing.assert_close(ours.double(), theirs, rtol=1e-5, atol=1e-6 * float(theirs.abs().max()))

@@ -1,12 +1,12 @@
-"""The EWA projection with a compiled backward pass: the ``"numba"`` backend's step 1.
+"""The EWA projection compiled, forward and backward: the ``"numba"`` backend's step 1.
 
-:func:`project` returns exactly what :func:`~dp4rl.modules.gaussian.projection.project_gaussians`
-returns (its forward *is* that function, run without recording a graph), but its gradient is one
-numba loop over the Gaussians instead of autograd through the ~50 small tensor operations of the
-projection: on a CPU those cost far more in per-operation overhead than in arithmetic at a few
-thousand Gaussians. The loop recomputes each Gaussian's projection in float64 from the inputs and
-applies the chain rule by hand, from the conic and the screen position back to the world centre,
-the quaternion and the scales. The cameras (``world_to_cam``, ``intrinsics``) get no gradient.
+:func:`project` computes what :func:`~dp4rl.modules.gaussian.projection.project_gaussians` computes
+(the same formulas in the same order, in float64 whatever the input dtype, cast back to it), each
+direction in one numba loop over the Gaussians instead of the ~50 small tensor operations of the
+torch function and their autograd: on a CPU those cost far more in per-operation overhead than in
+arithmetic at a few thousand Gaussians. The backward loop recomputes each Gaussian's projection and
+applies the chain rule by hand, from the conic and the screen position back to the world centre, the
+quaternion and the scales. The cameras (``world_to_cam``, ``intrinsics``) get no gradient.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numba
 import numpy as np
 import torch
 
-from dp4rl.modules.gaussian.projection import ProjectedGaussians, project_gaussians
+from dp4rl.modules.gaussian.projection import ProjectedGaussians
 
 __all__ = ["project"]
 
@@ -36,67 +36,101 @@ def _matmul(a, b, out, transpose_a=False, transpose_b=False):
             out[i, j] = total
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _camera(world_to_cam, intrinsics, b, width, height, r):
+    """Fills ``r`` with image ``b``'s rotation; its pinhole and the field-of-view clamp limits."""
+    for i in range(3):
+        for j in range(3):
+            r[i, j] = world_to_cam[b, i, j]
+    fx, fy = np.float64(intrinsics[b, 0, 0]), np.float64(intrinsics[b, 1, 1])
+    cx, cy = np.float64(intrinsics[b, 0, 2]), np.float64(intrinsics[b, 1, 2])
+    lim_x_pos = (width - cx) / fx + 0.15 * width / fx
+    lim_x_neg = cx / fx + 0.15 * width / fx
+    lim_y_pos = (height - cy) / fy + 0.15 * height / fy
+    lim_y_neg = cy / fy + 0.15 * height / fy
+    return fx, fy, cx, cy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _gaussian(means, quats, scales, world_to_cam, b, g, r, fx, fy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg,
+              near, eps2d, rq, m, sigma, cov, tmp):
+    """Gaussian ``(b, g)`` projected in float64, as ``project_gaussians`` computes it, with every
+    intermediate the backward pass needs (``rq``, ``m``, ``cov`` are filled in place)."""
+    q0, q1 = np.float64(quats[b, g, 0]), np.float64(quats[b, g, 1])
+    q2, q3 = np.float64(quats[b, g, 2]), np.float64(quats[b, g, 3])
+    q_norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    q_scale = max(q_norm, _QUAT_EPS)
+    w, x, y, z = q0 / q_scale, q1 / q_scale, q2 / q_scale, q3 / q_scale
+    rq[0, 0], rq[0, 1], rq[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    rq[1, 0], rq[1, 1], rq[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    rq[2, 0], rq[2, 1], rq[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    for i in range(3):
+        for j in range(3):
+            m[i, j] = rq[i, j] * np.float64(scales[b, g, j])
+    _matmul(m, m, sigma, transpose_b=True)
+    _matmul(r, sigma, tmp)
+    _matmul(tmp, r, cov, transpose_b=True)  # the camera-frame covariance
+    px, py, pz = np.float64(means[b, g, 0]), np.float64(means[b, g, 1]), np.float64(means[b, g, 2])
+    mx = r[0, 0] * px + r[0, 1] * py + r[0, 2] * pz + np.float64(world_to_cam[b, 0, 3])
+    my = r[1, 0] * px + r[1, 1] * py + r[1, 2] * pz + np.float64(world_to_cam[b, 1, 3])
+    mz = r[2, 0] * px + r[2, 1] * py + r[2, 2] * pz + np.float64(world_to_cam[b, 2, 3])
+    visible = mz > near
+    zz = mz if visible else 1.0
+    rx, ry = mx / zz, my / zz
+    cx_ = max(min(rx, lim_x_pos), -lim_x_neg)
+    cy_ = max(min(ry, lim_y_pos), -lim_y_neg)
+    tx, ty = zz * cx_, zz * cy_
+    j00, j02 = fx / zz, -fx * tx / (zz * zz)
+    j11, j12 = fy / zz, -fy * ty / (zz * zz)
+    # P = J cov (2 x 3), cov2d = P J^T
+    p00 = j00 * cov[0, 0] + j02 * cov[2, 0]
+    p01 = j00 * cov[0, 1] + j02 * cov[2, 1]
+    p02 = j00 * cov[0, 2] + j02 * cov[2, 2]
+    p10 = j11 * cov[1, 0] + j12 * cov[2, 0]
+    p11 = j11 * cov[1, 1] + j12 * cov[2, 1]
+    p12 = j11 * cov[1, 2] + j12 * cov[2, 2]
+    a = p00 * j00 + p02 * j02 + eps2d
+    bb = 0.5 * ((p01 * j11 + p02 * j12) + (p10 * j00 + p12 * j02))
+    c = p11 * j11 + p12 * j12 + eps2d
+    return (w, x, y, z, q_norm, q_scale, mx, my, mz, visible, zz, rx, ry, cx_, cy_, tx, ty, j00, j02, j11, j12,
+            p00, p01, p02, p10, p11, p12, a, bb, c)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _forward_kernel(means, quats, scales, world_to_cam, intrinsics, width, height, near, eps2d, means2d, conics,
+                    radii, depths, visible):
+    batch, num = means.shape[0], means.shape[1]
+    r, rq, m, sigma = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    cov, tmp = np.empty((3, 3)), np.empty((3, 3))
+    for b in range(batch):
+        fx, fy, cx, cy, lxp, lxn, lyp, lyn = _camera(world_to_cam, intrinsics, b, width, height, r)
+        for g in range(num):
+            out = _gaussian(means, quats, scales, world_to_cam, b, g, r, fx, fy, lxp, lxn, lyp, lyn, near, eps2d,
+                            rq, m, sigma, cov, tmp)
+            mx, my, mz, seen, zz = out[6], out[7], out[8], out[9], out[10]
+            a, bb, c = out[27], out[28], out[29]
+            det = max(a * c - bb * bb, _DET_MIN)
+            means2d[b, g, 0], means2d[b, g, 1] = fx * mx / zz + cx, fy * my / zz + cy
+            conics[b, g, 0], conics[b, g, 1], conics[b, g, 2] = c / det, -bb / det, a / det
+            radii[b, g, 0], radii[b, g, 1] = 3.0 * math.sqrt(a), 3.0 * math.sqrt(c)
+            depths[b, g], visible[b, g] = mz, seen
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _backward_kernel(means, quats, scales, world_to_cam, intrinsics, grad_means2d, grad_conics, grad_depths,
                      width, height, near, eps2d, grad_means, grad_quats, grad_scales):
     batch, num = means.shape[0], means.shape[1]
-    rq = np.empty((3, 3))
-    m = np.empty((3, 3))
-    sigma = np.empty((3, 3))
-    cov = np.empty((3, 3))
-    tmp = np.empty((3, 3))
-    g_cov = np.empty((3, 3))
-    g_sigma = np.empty((3, 3))
-    g_m = np.empty((3, 3))
+    r, rq, m, sigma = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    cov, tmp = np.empty((3, 3)), np.empty((3, 3))
+    g_cov, g_sigma, g_m = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     for b in range(batch):
-        r = np.empty((3, 3))
-        for i in range(3):
-            for j in range(3):
-                r[i, j] = world_to_cam[b, i, j]
-        fx, fy = np.float64(intrinsics[b, 0, 0]), np.float64(intrinsics[b, 1, 1])
-        cx, cy = np.float64(intrinsics[b, 0, 2]), np.float64(intrinsics[b, 1, 2])
-        lim_x_pos = (width - cx) / fx + 0.15 * width / fx
-        lim_x_neg = cx / fx + 0.15 * width / fx
-        lim_y_pos = (height - cy) / fy + 0.15 * height / fy
-        lim_y_neg = cy / fy + 0.15 * height / fy
+        fx, fy, cx, cy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg = _camera(
+            world_to_cam, intrinsics, b, width, height, r)
         for g in range(num):
-            # --- the forward quantities the chain rule needs ---
-            q0, q1 = np.float64(quats[b, g, 0]), np.float64(quats[b, g, 1])
-            q2, q3 = np.float64(quats[b, g, 2]), np.float64(quats[b, g, 3])
-            q_norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-            q_scale = max(q_norm, _QUAT_EPS)
-            w, x, y, z = q0 / q_scale, q1 / q_scale, q2 / q_scale, q3 / q_scale
-            rq[0, 0], rq[0, 1], rq[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
-            rq[1, 0], rq[1, 1], rq[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
-            rq[2, 0], rq[2, 1], rq[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
-            for i in range(3):
-                for j in range(3):
-                    m[i, j] = rq[i, j] * np.float64(scales[b, g, j])
-            _matmul(m, m, sigma, transpose_b=True)
-            _matmul(r, sigma, tmp)
-            _matmul(tmp, r, cov, transpose_b=True)  # the camera-frame covariance
-            px, py, pz = np.float64(means[b, g, 0]), np.float64(means[b, g, 1]), np.float64(means[b, g, 2])
-            mx = r[0, 0] * px + r[0, 1] * py + r[0, 2] * pz + np.float64(world_to_cam[b, 0, 3])
-            my = r[1, 0] * px + r[1, 1] * py + r[1, 2] * pz + np.float64(world_to_cam[b, 1, 3])
-            mz = r[2, 0] * px + r[2, 1] * py + r[2, 2] * pz + np.float64(world_to_cam[b, 2, 3])
-            visible = mz > near
-            zz = mz if visible else 1.0
-            rx, ry = mx / zz, my / zz
-            cx_ = max(min(rx, lim_x_pos), -lim_x_neg)
-            cy_ = max(min(ry, lim_y_pos), -lim_y_neg)
-            tx, ty = zz * cx_, zz * cy_
-            j00, j02 = fx / zz, -fx * tx / (zz * zz)
-            j11, j12 = fy / zz, -fy * ty / (zz * zz)
-            # P = J cov (2 x 3), cov2d = P J^T
-            p00 = j00 * cov[0, 0] + j02 * cov[2, 0]
-            p01 = j00 * cov[0, 1] + j02 * cov[2, 1]
-            p02 = j00 * cov[0, 2] + j02 * cov[2, 2]
-            p10 = j11 * cov[1, 0] + j12 * cov[2, 0]
-            p11 = j11 * cov[1, 1] + j12 * cov[2, 1]
-            p12 = j11 * cov[1, 2] + j12 * cov[2, 2]
-            a = p00 * j00 + p02 * j02 + eps2d
-            bb = 0.5 * ((p01 * j11 + p02 * j12) + (p10 * j00 + p12 * j02))
-            c = p11 * j11 + p12 * j12 + eps2d
+            (w, x, y, z, q_norm, q_scale, mx, my, mz, visible, zz, rx, ry, cx_, cy_, tx, ty, j00, j02, j11, j12,
+             p00, p01, p02, p10, p11, p12, a, bb, c) = _gaussian(
+                means, quats, scales, world_to_cam, b, g, r, fx, fy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg,
+                near, eps2d, rq, m, sigma, cov, tmp)
             det_raw = a * c - bb * bb
             det = max(det_raw, _DET_MIN)
 
@@ -177,34 +211,47 @@ def _backward_kernel(means, quats, scales, world_to_cam, intrinsics, grad_means2
                 grad_means[b, g, k] = r[0, k] * g_mx + r[1, k] * g_my + r[2, k] * g_mz
 
 
+def _flat(tensor: torch.Tensor, trailing) -> np.ndarray:
+    """``tensor [..., *trailing]`` as a contiguous ``[N, *trailing]`` NumPy view (a copy only when needed)."""
+    return tensor.detach().reshape(-1, *trailing).contiguous().numpy()
+
+
+def _flat_inputs(means, quats, scales, world_to_cam, intrinsics) -> list[np.ndarray]:
+    """The kernels' inputs over the flattened batch; the cameras broadcast to the Gaussians' batch dims."""
+    batch_shape, num = means.shape[:-2], means.shape[-2]
+    return [
+        _flat(means, (num, 3)), _flat(quats.to(means.dtype), (num, 4)), _flat(scales.to(means.dtype), (num, 3)),
+        _flat(world_to_cam.to(means.dtype).expand(*batch_shape, 4, 4), (4, 4)),
+        _flat(intrinsics.to(means.dtype).expand(*batch_shape, 3, 3), (3, 3)),
+    ]  # fmt: skip
+
+
 class _Project(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, scales, world_to_cam, intrinsics, width, height, near, eps2d):
         ctx.save_for_backward(means, quats, scales, world_to_cam, intrinsics)
         ctx.size = (width, height, near, eps2d)
-        proj = project_gaussians(means, quats, scales, world_to_cam, intrinsics, width, height, near=near,
-                                 eps2d=eps2d)
-        ctx.mark_non_differentiable(proj.radii, proj.visible)
-        return tuple(proj)
+        batch_shape, num = means.shape[:-2], means.shape[-2]
+        flat = _flat_inputs(means, quats, scales, world_to_cam, intrinsics)
+        outputs = [np.empty((flat[0].shape[0], num, k), dtype=flat[0].dtype) for k in (2, 3, 2)]
+        depths = np.empty((flat[0].shape[0], num), dtype=flat[0].dtype)
+        visible = np.empty((flat[0].shape[0], num), dtype=np.bool_)
+        _forward_kernel(*flat, float(width), float(height), float(near), float(eps2d), *outputs, depths, visible)
+        means2d, conics, radii = (torch.from_numpy(out).reshape(*batch_shape, num, -1) for out in outputs)
+        depths, visible = (torch.from_numpy(out).reshape(*batch_shape, num) for out in (depths, visible))
+        ctx.mark_non_differentiable(radii, visible)
+        return means2d, conics, radii, depths, visible
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_means2d, grad_conics, _grad_radii, grad_depths, _grad_visible):
         means, quats, scales, world_to_cam, intrinsics = ctx.saved_tensors
         width, height, near, eps2d = ctx.size
-        batch_shape = means.shape[:-2]
-        num = means.shape[-2]
-
-        def flat(t, trailing):
-            return t.detach().reshape(-1, *trailing).contiguous().numpy()
-
-        outputs = [np.zeros((int(np.prod(batch_shape, dtype=np.int64)), num, k)) for k in (3, 4, 3)]
-        _backward_kernel(
-            flat(means, (num, 3)), flat(quats, (num, 4)), flat(scales, (num, 3)),
-            flat(world_to_cam.expand(*batch_shape, 4, 4), (4, 4)), flat(intrinsics.expand(*batch_shape, 3, 3), (3, 3)),
-            flat(grad_means2d, (num, 2)), flat(grad_conics, (num, 3)), flat(grad_depths, (num,)),
-            float(width), float(height), float(near), float(eps2d), *outputs,
-        )  # fmt: skip
+        batch_shape, num = means.shape[:-2], means.shape[-2]
+        flat = _flat_inputs(means, quats, scales, world_to_cam, intrinsics)
+        upstream = [_flat(grad, grad.shape[len(batch_shape):]) for grad in (grad_means2d, grad_conics, grad_depths)]
+        outputs = [np.zeros((flat[0].shape[0], num, k)) for k in (3, 4, 3)]
+        _backward_kernel(*flat, *upstream, float(width), float(height), float(near), float(eps2d), *outputs)
         grads = [torch.from_numpy(out).to(means.dtype).reshape(*batch_shape, num, -1) for out in outputs]
         return (*grads, None, None, None, None, None, None)
 
@@ -221,9 +268,9 @@ def project(
     near: float = 0.01,
     eps2d: float = 0.3,
 ) -> ProjectedGaussians:
-    """:func:`~dp4rl.modules.gaussian.projection.project_gaussians` with the compiled backward pass.
+    """:func:`~dp4rl.modules.gaussian.projection.project_gaussians`, compiled.
 
-    Same arguments and outputs; CPU tensors of one dtype, with the cameras broadcastable to the
+    Same arguments and outputs (equal to rounding: float64 inside); CPU tensors, with the cameras broadcastable to the
     Gaussians' batch dims (``world_to_cam [..., 4, 4]``, ``intrinsics [..., 3, 3]``). Gradients reach
     ``means``, ``quats`` and ``scales``; where a camera itself requires a gradient, use
     ``project_gaussians``.

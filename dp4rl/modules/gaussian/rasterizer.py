@@ -3,12 +3,12 @@
 Rendering works on sparse (Gaussian, pixel) pairs, so its cost grows with the number of pairs, not
 with ``G x H x W``:
 
-1. EWA-project every Gaussian (:func:`~dp4rl.modules.gaussian.projection.project_gaussians`; the
-   ``"numba"`` backend takes its gradient in one compiled loop,
-   :func:`~dp4rl.modules.gaussian.numba_projection.project`, instead of autograd through its small ops).
+1. EWA-project every Gaussian: :func:`~dp4rl.modules.gaussian.projection.project_gaussians` (torch
+   autograd), or for ``"numba"`` the same projection compiled forward and backward
+   (:func:`~dp4rl.modules.gaussian.numba_projection.project`).
 2. Without gradient, per Gaussian (:func:`_footprints`): its pixel box, the largest
    ``sigma = d^T conic d / 2`` it draws, and its depth rank. The numba and torch backends both read
-   these, so they draw exactly the same pairs.
+   these, so given the same projection they draw exactly the same pairs.
 3. Composite front to back into the per-pixel sums ``sum w_i c_i``, ``sum w_i z_i`` and ``sum w_i``:
 
    - ``"numba"`` (:mod:`~dp4rl.modules.gaussian.numba_compositing`): compiled forward and backward
