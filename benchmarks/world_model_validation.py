@@ -13,7 +13,9 @@ and from the evaluation seeds 100000+), then report them:
 A cell is a run folder named ``<task>-<method>-s<seed>`` under the root; ``<method>`` is the row label
 (``dp3``, ``dp4base``, ``dp4full``, or any other, e.g. ``old-dp4full`` for a run of the earlier code).
 The report holds, per task and method, the success rate at every evaluated update (each seed and the
-mean), the mean over seeds of the final one, and for runs with a world model the last logged value of
+mean), the mean over seeds of the final one, the training action loss over the last quarter of the
+updates (how tightly the policy fits its demos: a run that fits them far better than another and
+succeeds less has memorised them), and for runs with a world model the last logged value of
 each unweighted term of ``loss_3d`` and ``loss_4d`` at its first and last log (are they learning?) and the mean absolute volume
 gate of the point encoder (does the policy read the volume?); a plot of the curves goes beside it.
 """
@@ -61,6 +63,14 @@ def load_cells(root: Path) -> dict[tuple[str, str], dict[int, Path]]:
     return cells
 
 
+def late_mean(rows: list[tuple[int, float]]) -> float | None:
+    """The mean of a logged scalar over the last quarter of its steps (how well the run fits its demos)."""
+    if not rows:
+        return None
+    start = 0.75 * rows[-1][0]
+    return statistics.mean(value for step, value in rows if step >= start)
+
+
 def percent(value: float) -> str:
     return f"{100 * value:.0f}"
 
@@ -70,8 +80,9 @@ def report(root: Path, plot: Path | None) -> str:
     if not cells:
         raise SystemExit(f"no run folders named <task>-<method>-s<seed> under {root}")
     lines = [
-        "| task | method | seeds | success at each evaluation (update: per seed -> mean) | final, mean |",
-        "|---|---|---|---|---|",
+        "| task | method | seeds | success at each evaluation (update: per seed -> mean) | final, mean "
+        "| training loss_action, last quarter, mean |",
+        "|---|---|---|---|---|---|",
     ]
     terms_lines = [
         "| task | method | seed | "
@@ -93,7 +104,11 @@ def report(root: Path, plot: Path | None) -> str:
             parts.append(f"{step}: {'/'.join(percent(v) for v in values)} -> {percent(means[-1])}")
         finals = [per_seed[max(per_seed)] for per_seed in rates.values() if per_seed]
         final = percent(statistics.mean(finals)) if finals else "-"
-        lines.append(f"| {task} | {method} | {len(finals)} | {'; '.join(parts) or 'running'} | {final} |")
+        fits = [late_mean(read_scalars(run_dir / "metrics" / "scalars" / "train" / "loss_action.csv"))
+                for run_dir in seeds.values()]
+        fits = [fit for fit in fits if fit is not None]
+        fit = f"{statistics.mean(fits):.2g}" if fits else "-"
+        lines.append(f"| {task} | {method} | {len(finals)} | {'; '.join(parts) or 'running'} | {final} | {fit} |")
         curves[task, method] = (steps, means, len(finals))
         for seed, run_dir in sorted(seeds.items()):
             scalars = run_dir / "metrics" / "scalars" / "train"

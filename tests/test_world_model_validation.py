@@ -34,8 +34,9 @@ def _run(root: Path, name: str, success: dict[int, float], terms: dict[str, list
 
 
 def test_report_averages_seeds_per_evaluation_and_reads_the_terms_and_gate(validation, tmp_path):
-    _run(tmp_path, "lift-dp3-s0", {1000: 0.9, 2000: 0.9})
-    _run(tmp_path, "lift-dp3-s1", {1000: 0.8, 2000: 1.0})
+    # the training action loss: the last quarter of the steps (1500-2000) counts, 0.002 and 0.004 -> 0.003
+    _run(tmp_path, "lift-dp3-s0", {1000: 0.9, 2000: 0.9}, {"loss_action": [(100, 0.5), (1500, 0.003), (2000, 0.001)]})
+    _run(tmp_path, "lift-dp3-s1", {1000: 0.8, 2000: 1.0}, {"loss_action": [(1000, 0.5), (2000, 0.004)]})
     depth = [(50, 0.03), (1000, 0.01), (2000, 0.005)]
     _run(tmp_path, "lift-dp4full-s0", {1000: 0.95}, {"unweighted_loss_3d_depth": depth}, gate=[0.01, -0.03])
     # a resumed run logs its resumed step again: the last value wins
@@ -44,8 +45,8 @@ def test_report_averages_seeds_per_evaluation_and_reads_the_terms_and_gate(valid
     )
     (tmp_path / "notes").mkdir()  # not a run folder: ignored
     text = validation.report(tmp_path, tmp_path / "curves.png")
-    assert "| lift | dp3 | 2 | 1000: 90/80 -> 85; 2000: 90/100 -> 95 | 95 |" in text
-    assert "| lift | dp4full | 1 | 1000: 95 -> 95 | 95 |" in text
+    assert "| lift | dp3 | 2 | 1000: 90/80 -> 85; 2000: 90/100 -> 95 | 95 | 0.003 |" in text
+    assert "| lift | dp4full | 1 | 1000: 95 -> 95 | 95 | - |" in text
     terms_row = next(line for line in text.splitlines() if line.startswith("| lift | dp4full | 0 |"))
     cells = [cell.strip() for cell in terms_row.strip("|").split("|")]
     assert cells[3:] == ["-", "0.03 -> 0.005", "-", "-", "-", "-", "0.02"]
