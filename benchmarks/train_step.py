@@ -8,8 +8,9 @@ CPU time and median wall time over ``--repeats`` rounds, with the load average.
 - The training update as the recipe runs it (sample a batch with its sample-time transforms,
   ``DP4Loss`` forward, backward, gradient clipping, AdamW) for ``encoder=dp3`` and ``encoder=dp4``, DP4
   both during the deformation warm-up (the deformation net frozen) and after it, and after it with the
-  torch rasterizer instead of the compiled one (what the CPU default was). Targets: DP4 / DP3 <= 2.0
-  (stretch 1.6).
+  torch rasterizer instead of the compiled one (what the CPU default was), with the opt-in bfloat16
+  voxel UNet, and as the cpu preset had it before its speed choices (``BEFORE``: every observed
+  frame's volume, 4 rendered frames). Targets: DP4 / DP3 <= 2.0 (stretch 1.6).
 - The parts of those updates, timed separately in the same rounds: the encoded batch is cut from
   the encoders (detached leaves), so the actor's and the world model's forward+backward run alone
   and the encoders' backward takes the gradients they leave on the cut. Same operations as the
@@ -73,6 +74,12 @@ class Method:
     @property
     def world(self):
         return self.loss.world_model_loss if self.loss.uses_world_model else None
+
+
+#: The cpu preset's DP4 before its speed choices (validated in docs/world_model_validation.md): the row
+#: that shows what they save.
+BEFORE = ("preset.encoder.voxel_frames=all", "preset.world_model.max_frames=4")
+BEFORE_LABEL = "every frame's volume, 4 rendered frames"
 
 
 def build(encoder: str, overrides: list[str]) -> Method:
@@ -209,6 +216,7 @@ def main() -> None:
     if not args.data:
         overrides.append("data.num_demos=2")
     dp3, dp4 = build("dp3", overrides), build("dp4", overrides)
+    before = build("dp4", [*overrides, *BEFORE])
     params = {m.name: sum(p.numel() for p in m.policy.modules().parameters()) / 1e6 for m in (dp3, dp4)}
     print(f"preset={args.preset}, batch {dp4.cfg.preset.batch_size}, one thread; ms as CPU / wall, medians of "
           f"{args.repeats} interleaved rounds\n")
@@ -221,6 +229,7 @@ def main() -> None:
         "dp4, after warm-up": (dp4, True, "auto"),
         "dp4, after warm-up, torch rasterizer": (dp4, True, "torch"),
         "dp4, after warm-up, bf16 voxel UNet": (dp4, True, "auto", True),
+        "dp4, after warm-up, " + BEFORE_LABEL: (before, True, "auto"),
     }
     print(load_average())
     updates = time_interleaved({name: update_fn(*run) for name, run in runs.items()}, repeats=args.repeats)
