@@ -548,3 +548,29 @@ def test_voxel_encoder_on_the_last_frame_encodes_only_it_and_every_frame_reads_i
         GlobalVoxelEncoder(voxel_frames="last")(TensorDict({VOXEL_GRID: torch.rand(10, V, V, V)}, []))
     with pytest.raises(ValueError, match="voxel_frames: expected one of"):
         GlobalVoxelEncoder(voxel_frames="first")
+
+
+def test_volume_dropout_drops_whole_frames_in_training_only():
+    torch.manual_seed(0)
+    fused = _opened(LocalPointEncoder(volume_channels=16, point_bounds=UNIT_BOX, volume_dropout=0.5))
+    plain = _opened(LocalPointEncoder(volume_channels=16, point_bounds=UNIT_BOX))
+    plain.load_state_dict(fused.state_dict())
+    g = torch.Generator().manual_seed(4)
+    td = TensorDict(point_cloud=torch.rand(64, 2, 50, 3, generator=g),
+                    feature_volume=torch.randn(64, 2, 16, V, V, V, generator=g), batch_size=[64])
+    without = TensorDict(point_cloud=td["point_cloud"], feature_volume=torch.zeros_like(td["feature_volume"]),
+                         batch_size=[64])
+    # in eval mode it is the plain encoder
+    fused.eval(), plain.eval()
+    torch.testing.assert_close(fused(td.clone())[LOCAL_FEAT], plain(td.clone())[LOCAL_FEAT])
+    # in training mode each frame either reads no volume (DP3's feature) or the volume scaled by 2
+    fused.train()
+    out = fused(td.clone())[LOCAL_FEAT]
+    dropped = (out - plain(without.clone())[LOCAL_FEAT]).abs().amax(-1) < 1e-6
+    doubled = td.clone()
+    doubled["feature_volume"] = 2 * td["feature_volume"]
+    kept = (out - plain(doubled)[LOCAL_FEAT]).abs().amax(-1) < 1e-6
+    assert bool((dropped ^ kept).all())  # every frame one or the other
+    assert 0.3 < dropped.float().mean() < 0.7
+    with pytest.raises(ValueError, match="volume_dropout: expected a probability"):
+        LocalPointEncoder(volume_channels=16, point_bounds=UNIT_BOX, volume_dropout=1.0)

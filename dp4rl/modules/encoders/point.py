@@ -50,6 +50,9 @@ class LocalPointEncoder(TensorDictModuleBase):
             volume (DP3). Defaults to 0.
         volume_bounds (box, optional): the box the volume spans; needed with ``volume_channels > 0``.
             Defaults to ``point_bounds``.
+        volume_dropout (float, optional): in training mode, each frame's sampled volume features are
+            zeroed with this probability (those kept scaled by ``1 / (1 - p)``), all its points at once;
+            off in eval mode. Defaults to 0.
         in_keys (sequence of NestedKey, optional): the point cloud, then the feature volume when
             ``volume_channels > 0``. Defaults to ``[POINT_CLOUD]`` or ``[POINT_CLOUD, FEATURE_VOLUME]``.
         out_keys (sequence of NestedKey, optional): the feature. Defaults to ``[LOCAL_FEAT]``.
@@ -83,6 +86,7 @@ class LocalPointEncoder(TensorDictModuleBase):
         point_bounds: torch.Tensor | Sequence[Sequence[float]] | None = None,
         volume_channels: int = 0,
         volume_bounds: torch.Tensor | Sequence[Sequence[float]] | None = None,
+        volume_dropout: float = 0.0,
         *,
         in_keys: Sequence | None = None,
         out_keys: Sequence = (LOCAL_FEAT,),
@@ -90,6 +94,8 @@ class LocalPointEncoder(TensorDictModuleBase):
         super().__init__()
         if volume_channels < 0:
             raise ValueError(f"volume_channels: expected >= 0, got {volume_channels}")
+        if not 0.0 <= volume_dropout < 1.0:
+            raise ValueError(f"volume_dropout: expected a probability in [0, 1), got {volume_dropout}")
         volume_bounds = point_bounds if volume_bounds is None else volume_bounds
         if volume_channels and volume_bounds is None:
             raise ValueError("LocalPointEncoder: volume_channels > 0 needs volume_bounds (or point_bounds)")
@@ -102,6 +108,7 @@ class LocalPointEncoder(TensorDictModuleBase):
         self.out_keys = list(out_keys)
         self.point_channels = point_channels
         self.volume_channels = volume_channels
+        self.volume_dropout = float(volume_dropout)
         self.out_dim = point_feature_dim
         self.register_buffer("point_bounds", None if point_bounds is None else as_bounds(point_bounds))
         if volume_channels:
@@ -133,6 +140,11 @@ class LocalPointEncoder(TensorDictModuleBase):
             volume = tensordict.get(self.in_keys[1])
             check_tensor(self.in_keys[1], volume, (self.volume_channels, None, None, None), floating=True)
             sampled = trilinear_sample(volume, points[..., :3], self.volume_bounds)
+            if self.volume_dropout and self.training:
+                # A whole frame's cloud at once: that frame is encoded as DP3 would, so the policy
+                # learns to act from the points alone and the volume can only add to it.
+                keep = torch.rand(sampled.shape[:-2], device=sampled.device) >= self.volume_dropout
+                sampled = sampled * (keep[..., None, None] / (1.0 - self.volume_dropout))
             inputs = torch.cat((inputs, self.volume_gate * sampled), dim=-1)
         # max's backward scatters into one point per channel; amax's compares all points again.
         pooled = self.point_mlp(inputs).max(dim=-2).values

@@ -16,6 +16,7 @@ encoder:
   voxel_pose: true        # agent_pos into the voxel UNet's coarsest stage, as the paper feeds the robot pose
   global_feature_dim: 0   # no pooled volume summary in the condition: the point encoder samples the volume
   volume_channels: 64
+  volume_dropout: 0.0     # training: a frame's sampled volume zeroed with this probability (docs/config.md)
   voxel_bf16: false       # bfloat16 autocast for the 3D UNet (opt-in, docs/config.md)
   voxel_frames: all       # the 3D UNet encodes every observed frame
   image_crop_size: 76     # encoder=dp: Diffusion Policy's random 84 -> 76 crop (the centre at evaluation)
