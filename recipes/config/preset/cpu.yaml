@@ -4,8 +4,8 @@ num_demos: 40
 image_size: 84
 num_points: 256
 batch_size: 16
-num_updates: 1200
-eval_every: 600
+num_updates: 2000
+eval_every: 1000
 eval_episodes: 20
 voxel_bounds: workspace   # the crop box at V=16 (a 2.7 m view at 16 voxels would be 17 cm each)
 precompute_transforms: true  # points and voxel grids once per stored frame (~0.25 MB each), not per sample: -55 ms an update
@@ -32,4 +32,4 @@ world_model:
   coverage_weight: 1.0    # rendered alpha vs what the depth term scores, on every pixel
   warmup_steps: 500       # the deformation net is frozen (not skipped) for this many updates
   workspace_only: true    # compare renders only where the cropped cloud can explain the pixels
-  max_frames: 4           # frames of each batch rendered: rendering dominates a CPU update
+  max_frames: 2           # frames of each batch rendered (the world model is ~30% of a CPU update at 4)
