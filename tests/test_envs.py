@@ -2,7 +2,8 @@
 objects, GL robustness and memory."""
 
 import gc
-import os
+import subprocess
+import sys
 
 import mujoco
 import numpy as np
@@ -194,22 +195,33 @@ def test_a_task_whose_model_draws_nothing_keeps_its_compiled_model(lift):
     assert lift.robosuite_env.sim is not compiled  # Lift draws its cube: a model per episode
 
 
-def _resident_mb() -> float:
+_MEMORY_PROBE = """
+import os, torch
+from dp4rl.envs import RobosuiteEnv
+from dp4rl.keys import DEPTH
+
+def resident_mb():
     with open("/proc/self/statm") as statm:
         return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+env = RobosuiteEnv("Lift", image_size=16, seed=0)
+for seed in range(40):  # the allocator's and the EGL driver's pools fill up first
+    env.set_seed(seed)
+    env.reset()
+start = resident_mb()
+for seed in range(200):
+    env.set_seed(seed)
+    assert bool(torch.isfinite(env.reset()[DEPTH]).all())
+print(resident_mb() - start)
+env.close()
+"""
 
 
 def test_memory_stays_flat_over_200_resets():
     """A model per episode, rendered: no sim, render context or GL memory is left behind."""
-    env = RobosuiteEnv("Lift", image_size=16, seed=0)
-    for seed in range(40):  # the allocator's and the EGL driver's pools fill up first
-        env.set_seed(seed)
-        env.reset()
-    start = _resident_mb()
-    for seed in range(200):
-        env.set_seed(seed)
-        assert bool(torch.isfinite(env.reset()[DEPTH]).all())
-    growth = _resident_mb() - start
-    env.close()
+    # In a fresh process: the heap of a process that has run other tests grows by tens of MB on its
+    # own (measured: 58 MB over these resets after the tests before this file, under 20 MB alone).
+    probe = subprocess.run([sys.executable, "-c", _MEMORY_PROBE], capture_output=True, text=True, check=True)
+    growth = float(probe.stdout.split()[-1])
     # A leaked model and its render context are ~10 MB each (meshes and textures): 200 would be ~2 GB.
     assert growth < 20, f"resident memory grew {growth:.1f} MB over 200 resets"
