@@ -92,8 +92,9 @@ def _gaussian(means, quats, scales, world_to_cam, b, g, r, fx, fy, lim_x_pos, li
     a = p00 * j00 + p02 * j02 + eps2d
     bb = 0.5 * ((p01 * j11 + p02 * j12) + (p10 * j00 + p12 * j02))
     c = p11 * j11 + p12 * j12 + eps2d
+    det_raw = a * c - bb * bb
     return (w, x, y, z, q_norm, q_scale, mx, my, mz, visible, zz, rx, ry, cx_, cy_, tx, ty, j00, j02, j11, j12,
-            p00, p01, p02, p10, p11, p12, a, bb, c)
+            p00, p01, p02, p10, p11, p12, a, bb, c, det_raw, max(det_raw, _DET_MIN))
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -105,11 +106,10 @@ def _forward_kernel(means, quats, scales, world_to_cam, intrinsics, width, heigh
     for b in range(batch):
         fx, fy, cx, cy, lxp, lxn, lyp, lyn = _camera(world_to_cam, intrinsics, b, width, height, r)
         for g in range(num):
-            out = _gaussian(means, quats, scales, world_to_cam, b, g, r, fx, fy, lxp, lxn, lyp, lyn, near, eps2d,
-                            rq, m, sigma, cov, tmp)
-            mx, my, mz, seen, zz = out[6], out[7], out[8], out[9], out[10]
-            a, bb, c = out[27], out[28], out[29]
-            det = max(a * c - bb * bb, _DET_MIN)
+            (_, _, _, _, _, _, mx, my, mz, seen, zz, _, _, _, _, _, _, _, _, _, _,
+             _, _, _, _, _, _, a, bb, c, _, det) = _gaussian(
+                means, quats, scales, world_to_cam, b, g, r, fx, fy, lxp, lxn, lyp, lyn, near, eps2d,
+                rq, m, sigma, cov, tmp)
             means2d[b, g, 0], means2d[b, g, 1] = fx * mx / zz + cx, fy * my / zz + cy
             conics[b, g, 0], conics[b, g, 1], conics[b, g, 2] = c / det, -bb / det, a / det
             radii[b, g, 0], radii[b, g, 1] = 3.0 * math.sqrt(a), 3.0 * math.sqrt(c)
@@ -122,17 +122,15 @@ def _backward_kernel(means, quats, scales, world_to_cam, intrinsics, grad_means2
     batch, num = means.shape[0], means.shape[1]
     r, rq, m, sigma = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     cov, tmp = np.empty((3, 3)), np.empty((3, 3))
-    g_cov, g_sigma, g_m = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    g_cov, g_sigma, g_m, g_rq = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     for b in range(batch):
         fx, fy, cx, cy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg = _camera(
             world_to_cam, intrinsics, b, width, height, r)
         for g in range(num):
             (w, x, y, z, q_norm, q_scale, mx, my, mz, visible, zz, rx, ry, cx_, cy_, tx, ty, j00, j02, j11, j12,
-             p00, p01, p02, p10, p11, p12, a, bb, c) = _gaussian(
+             p00, p01, p02, p10, p11, p12, a, bb, c, det_raw, det) = _gaussian(
                 means, quats, scales, world_to_cam, b, g, r, fx, fy, lim_x_pos, lim_x_neg, lim_y_pos, lim_y_neg,
                 near, eps2d, rq, m, sigma, cov, tmp)
-            det_raw = a * c - bb * bb
-            det = max(det_raw, _DET_MIN)
 
             # --- conics (c, -b, a) / det -> a, b, c ---
             g_ca, g_cb, g_cc = np.float64(grad_conics[b, g, 0]), np.float64(grad_conics[b, g, 1]), np.float64(grad_conics[b, g, 2])
@@ -166,16 +164,13 @@ def _backward_kernel(means, quats, scales, world_to_cam, intrinsics, grad_means2
                     g_sigma[i, j] = g_sigma[j, i] = symmetric
                 g_sigma[i, i] *= 2.0
             _matmul(g_sigma, m, g_m)
-            g_r00 = g_r01 = g_r02 = g_r10 = g_r11 = g_r12 = g_r20 = g_r21 = g_r22 = 0.0
             for j in range(3):
-                s_j = np.float64(scales[b, g, j])
                 grad_scales[b, g, j] = g_m[0, j] * rq[0, j] + g_m[1, j] * rq[1, j] + g_m[2, j] * rq[2, j]
-                if j == 0:
-                    g_r00, g_r10, g_r20 = g_m[0, 0] * s_j, g_m[1, 0] * s_j, g_m[2, 0] * s_j
-                elif j == 1:
-                    g_r01, g_r11, g_r21 = g_m[0, 1] * s_j, g_m[1, 1] * s_j, g_m[2, 1] * s_j
-                else:
-                    g_r02, g_r12, g_r22 = g_m[0, 2] * s_j, g_m[1, 2] * s_j, g_m[2, 2] * s_j
+                for i in range(3):
+                    g_rq[i, j] = g_m[i, j] * np.float64(scales[b, g, j])
+            g_r00, g_r01, g_r02 = g_rq[0, 0], g_rq[0, 1], g_rq[0, 2]
+            g_r10, g_r11, g_r12 = g_rq[1, 0], g_rq[1, 1], g_rq[1, 2]
+            g_r20, g_r21, g_r22 = g_rq[2, 0], g_rq[2, 1], g_rq[2, 2]
             # rotation matrix -> the normalized quaternion -> the raw one
             g_w = 2.0 * (-z * g_r01 + y * g_r02 + z * g_r10 - x * g_r12 - y * g_r20 + x * g_r21)
             g_x = 2.0 * (y * g_r01 + z * g_r02 + y * g_r10 - 2 * x * g_r11 - w * g_r12 + z * g_r20 + w * g_r21
@@ -229,10 +224,11 @@ def _flat_inputs(means, quats, scales, world_to_cam, intrinsics) -> list[np.ndar
 class _Project(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, scales, world_to_cam, intrinsics, width, height, near, eps2d):
+        # The tensors are saved for autograd's in-place checks; the kernels read their NumPy views.
         ctx.save_for_backward(means, quats, scales, world_to_cam, intrinsics)
         ctx.size = (width, height, near, eps2d)
         batch_shape, num = means.shape[:-2], means.shape[-2]
-        flat = _flat_inputs(means, quats, scales, world_to_cam, intrinsics)
+        flat = ctx.flat = _flat_inputs(means, quats, scales, world_to_cam, intrinsics)
         outputs = [np.empty((flat[0].shape[0], num, k), dtype=flat[0].dtype) for k in (2, 3, 2)]
         depths = np.empty((flat[0].shape[0], num), dtype=flat[0].dtype)
         visible = np.empty((flat[0].shape[0], num), dtype=np.bool_)
@@ -245,10 +241,10 @@ class _Project(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_means2d, grad_conics, _grad_radii, grad_depths, _grad_visible):
-        means, quats, scales, world_to_cam, intrinsics = ctx.saved_tensors
+        means = ctx.saved_tensors[0]  # unpacking checks that no saved input was changed in place
         width, height, near, eps2d = ctx.size
         batch_shape, num = means.shape[:-2], means.shape[-2]
-        flat = _flat_inputs(means, quats, scales, world_to_cam, intrinsics)
+        flat = ctx.flat
         upstream = [_flat(grad, grad.shape[len(batch_shape):]) for grad in (grad_means2d, grad_conics, grad_depths)]
         outputs = [np.zeros((flat[0].shape[0], num, k)) for k in (3, 4, 3)]
         _backward_kernel(*flat, *upstream, float(width), float(height), float(near), float(eps2d), *outputs)
