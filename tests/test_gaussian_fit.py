@@ -106,11 +106,13 @@ def test_fits_one_real_robosuite_frame(bounds, workspace_only, max_depth_cm):
     torch.manual_seed(0)
     batch = frame_batch(lift_frame(), bounds)
     loss = fit_loss(bounds, workspace_only=workspace_only)
-    history = fit(loss, batch, steps=150, lr=2e-3, eval_every=150)
+    # 150 steps ended on the plateau at ~20 dB (19.99 with MuJoCo 3.3.0, 20.01 with 3.3.7); by 250 both
+    # are past it at ~26 dB, so the bound below keeps a 3 dB margin.
+    history = fit(loss, batch, steps=250, lr=2e-3, eval_every=250)
     first, last = history[0], history[-1]
     assert first["psnr"] < 10
     # The benchmark reaches >= 25 dB; this short run only has to be on its way.
-    assert last["psnr"] > 20, history
+    assert last["psnr"] > 23, history
     assert last["depth_cm"] < max_depth_cm and last["coverage"] > 0.95, history
     # Depth counts: an MSE in m^2 on the alpha-normalised depth was ~0.2% of loss_3d on this frame.
     with torch.no_grad():
