@@ -12,6 +12,8 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
+from dp4rl.geometry import numba_trilinear
+
 __all__ = ["VOXEL_CHANNELS", "as_bounds", "normalize_to_bounds", "trilinear_sample", "voxelize"]
 
 #: mean xyz normalized to [-1, 1] over the box (3), mean rgb (3), voxel index / (V - 1) (3), occupancy (1).
@@ -148,6 +150,14 @@ def trilinear_sample(
         if isinstance(bounds, torch.Tensor)
         else as_bounds(bounds, device=points.device, dtype=points.dtype)
     )
+    if _compiled_applies(volume, points):
+        lo, hi = box.to(points)
+        size = points.new_tensor(volume.shape[-3:])
+        # Voxel i's centre is lo + (i + 0.5) s: coordinate i.
+        coords = (points - lo) / (hi - lo) * size - 0.5
+        return numba_trilinear.sample(
+            volume.reshape(-1, channels, *volume.shape[-3:]), coords.to(volume.dtype).reshape(-1, num_points, 3)
+        ).reshape(*volume_batch, num_points, channels)
     normalized = normalize_to_bounds(points, box)
     # grid_sample reads (x, y, z) as (W, H, D) = (iz, iy, ix): reverse the axes.
     grid = normalized.flip(-1).reshape(-1, 1, 1, num_points, 3)
@@ -159,3 +169,12 @@ def trilinear_sample(
         align_corners=False,
     )
     return sampled.reshape(*volume_batch, channels, num_points).transpose(-1, -2)
+
+
+def _compiled_applies(volume: torch.Tensor, points: torch.Tensor) -> bool:
+    """Whether :mod:`~dp4rl.geometry.numba_trilinear` samples: CPU float32/float64 (else grid_sample)."""
+    return (
+        volume.device.type == "cpu"
+        and points.device.type == "cpu"
+        and volume.dtype in (torch.float32, torch.float64)
+    )
