@@ -176,6 +176,7 @@ def make_buffer(
         transforms=transforms,
         precompute=cfg.preset.precompute_transforms,
         next_frame=loss.uses_world_model,
+        obs_keys=loss.in_keys,
         generator=generator,
     )
 

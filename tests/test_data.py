@@ -20,6 +20,7 @@ from dp4rl.data import (
     FrameStorage,
     PaddedWindowSampler,
     SplitWindow,
+    WindowStorage,
     collect_demos,
     load_demo_buffer,
     workspace_bounds,
@@ -377,6 +378,24 @@ def test_split_window_follows_the_training_contract(finals):
         SplitWindow(n_obs_steps=2, horizon=4)(storage.get(windows).exclude(FRAME_INDEX))
 
 
+@pytest.mark.parametrize("finals", [False, True])
+def test_window_storage_gathers_the_split_batch(finals):
+    frames = _numbered_frames_with_finals() if finals else _numbered_frames()
+    windows = PaddedWindowSampler(4, pad_before=1, pad_after=2, next_offset=2).window_indices(FrameStorage(frames))
+    split = SplitWindow(n_obs_steps=2, horizon=4)
+    batch = WindowStorage(frames, split).get(windows)
+    expected = split(FrameStorage(frames).get(windows))
+    assert set(batch.keys(True, True)) == set(expected.keys(True, True))
+    assert (batch == expected).all()
+    # only the named observation keys; the next frame's keys come with it
+    only = WindowStorage(frames, SplitWindow(2, 4, obs_keys=[AGENT_POS])).get(windows)
+    assert set(only.keys()) == {AGENT_POS, ACTION_CHUNK, NEXT, NEXT_FRAME_VALID, EPISODE}
+    # slices and 1D indices are FrameStorage's
+    assert torch.equal(WindowStorage(frames, split).get(torch.tensor([3, 1]))[AGENT_POS], frames[AGENT_POS][[3, 1]])
+    with pytest.raises(IndexError, match=r"WindowStorage: index out of range"):
+        WindowStorage(frames, split).get(windows + len(frames))
+
+
 def test_training_batch_from_collected_demos(lift_demos):
     bounds = workspace_bounds("Lift")
     transforms = [DepthToPointCloud(), CropPointCloud(bounds), Voxelize(bounds, resolution=8)]
@@ -426,9 +445,30 @@ def test_precomputed_transforms_give_the_same_batches(lift_demos):
     assert isinstance(storage[RGB], MemoryMappedTensor) and not isinstance(
         storage[VOXEL_GRID], MemoryMappedTensor
     )
-    assert not precomputed._transform[1:]  # nothing left to run at sample time
+    assert len(precomputed._transform) == 0  # nothing left to run at sample time (the storage splits)
     for _ in range(3):
         expected, batch = plain.sample(), precomputed.sample()
         assert set(batch.keys(True, True)) == set(expected.keys(True, True))
         for key in expected.keys(True, True):
             assert torch.equal(batch[key], expected[key]), key
+
+
+@pytest.mark.parametrize("precompute", [False, True])
+def test_a_batch_gathers_only_the_observation_keys_asked_for(lift_demos, precompute):
+    bounds = workspace_bounds("Lift")
+
+    def buffer(obs_keys):
+        transforms = [DepthToPointCloud(), CropPointCloud(bounds), Voxelize(bounds, resolution=8)]
+        return load_demo_buffer(
+            lift_demos, batch_size=8, transforms=transforms, precompute=precompute, next_frame=False,
+            obs_keys=obs_keys, generator=torch.Generator().manual_seed(0),
+        )  # fmt: skip
+
+    # a DP3 batch: the point cloud and the state, no images (a feature volume is made later: passed over)
+    full, dp3 = buffer(None).sample(), buffer([POINT_CLOUD, AGENT_POS, "feature_volume"]).sample()
+    stored = {POINT_CLOUD, AGENT_POS, ACTION_CHUNK, EPISODE}
+    # without precomputing, the transforms' inputs are gathered to make the voxel grid at sample time
+    made = set() if precompute else {RGB, DEPTH, INTRINSICS, CAM_TO_WORLD, POINTS, COLORS, POINT_MASK, VOXEL_GRID}
+    assert set(dp3.keys()) == stored | made
+    for key in stored | made:
+        assert torch.equal(dp3[key], full[key]), key

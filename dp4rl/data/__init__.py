@@ -11,7 +11,7 @@ from dp4rl.data.dp3_zarr import import_dp3_zarr
 from dp4rl.data.point_cloud import point_cloud_transform
 from dp4rl.data.sampler import PaddedWindowSampler
 from dp4rl.data.storage import DemoDataset, DemoWriter, FrameStorage
-from dp4rl.data.window import SplitWindow
+from dp4rl.data.window import SplitWindow, WindowStorage
 from dp4rl.data.workspace import SCENE_BOUNDS, WORKSPACE_BOUNDS, scene_bounds, workspace_bounds
 
 _NEED_ROBOSUITE = {"collect_demos": "dp4rl.data.collect", "import_robomimic": "dp4rl.data.robomimic"}
@@ -24,6 +24,7 @@ __all__ = [
     "FrameStorage",
     "PaddedWindowSampler",
     "SplitWindow",
+    "WindowStorage",
     "collect_demos",
     "import_dp3_zarr",
     "import_robomimic",

@@ -7,14 +7,16 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.data import ReplayBuffer
 from torchrl.envs import Compose, Transform
 from tqdm import tqdm
 
 from dp4rl.checks import check_horizon
 from dp4rl.data.sampler import PaddedWindowSampler
-from dp4rl.data.storage import DemoDataset, FrameStorage
-from dp4rl.data.window import SplitWindow
+from dp4rl.data.storage import DemoDataset
+from dp4rl.data.window import SplitWindow, WindowStorage
+from dp4rl.keys import ACTION, EPISODE, FINAL_FRAME
 
 __all__ = ["load_demo_buffer"]
 
@@ -29,6 +31,7 @@ def load_demo_buffer(
     transforms: Sequence[Transform] = (),
     precompute: bool = False,
     next_frame: bool = True,
+    obs_keys: Sequence[NestedKey] | None = None,
     generator: torch.Generator | None = None,
 ) -> ReplayBuffer:
     """A :class:`~torchrl.data.ReplayBuffer` whose ``sample()`` is a training batch of ``batch_size`` windows.
@@ -58,6 +61,10 @@ def load_demo_buffer(
             what they add for all frames: ~0.25 MB a frame for 84x84 cropped points and a 16^3 voxel
             grid (0.4 GB for 40 Lift demos), but 40 MB a frame for a 100^3 grid. Defaults to ``False``.
         next_frame (bool, optional): expose frame ``t0 + To`` under ``"next"``. Defaults to ``True``.
+        obs_keys (sequence of NestedKey, optional): the observation keys the batch needs (e.g. a loss's
+            ``in_keys``); the stored keys that sample-time ``transforms`` read are gathered too, the
+            rest are not (a DP3 batch skips the images). Keys the frames do not hold (made later by
+            an encoder) are passed over. Defaults to every stored key.
         generator (torch.Generator, optional): makes the window draws reproducible.
 
     Examples:
@@ -80,17 +87,32 @@ def load_demo_buffer(
         pad_after=n_action_steps - 1,
         next_offset=n_obs_steps if next_frame else None,
     )
-    split = SplitWindow(n_obs_steps, horizon, next_keys=None if next_frame else ())
-    storage = dataset.storage()
+    frames = dataset.frames
     if precompute and transforms:
-        storage, transforms = FrameStorage(_precompute(dataset.frames, Compose(*transforms))), ()
+        frames, transforms = _precompute(frames, Compose(*transforms)), ()
+    split = SplitWindow(
+        n_obs_steps,
+        horizon,
+        obs_keys=None if obs_keys is None else _gathered_keys(frames, obs_keys, transforms),
+        next_keys=None if next_frame else (),
+    )
+    # The storage splits each window as it gathers it: only the columns the batch keeps are copied.
     return ReplayBuffer(
-        storage=storage,
+        storage=WindowStorage(frames, split),
         sampler=sampler,
         batch_size=batch_size,
-        transform=Compose(split, *transforms),
+        transform=Compose(*transforms),
         generator=generator,
     )
+
+
+def _gathered_keys(
+    frames: TensorDictBase, obs_keys: Sequence[NestedKey], transforms: Sequence[Transform]
+) -> list[NestedKey]:
+    """The stored observation keys among ``obs_keys`` and the ``transforms``' inputs."""
+    wanted = {*obs_keys, *(key for transform in transforms for key in transform.in_keys)}
+    not_observations = (ACTION, EPISODE, FINAL_FRAME)
+    return [key for key in frames.keys() if key in wanted and key not in not_observations]
 
 
 def _precompute(frames: TensorDictBase, transform: Transform, chunk: int = 256) -> TensorDictBase:

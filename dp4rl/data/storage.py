@@ -195,20 +195,30 @@ class FrameStorage(TensorStorage):
     """
 
     def get(self, index):
-        if not isinstance(index, torch.Tensor) or index.dtype not in (torch.int64, torch.int32):
+        if not is_row_index(index):
             return super().get(index)
-        rows = index.reshape(-1)
-        if rows.numel() and (int(rows.min()) < 0 or int(rows.max()) >= len(self)):
-            raise IndexError(f"FrameStorage: index out of range [0, {len(self)})")
-        frames = self._storage[: len(self)]
-
-        def gather(value: torch.Tensor) -> torch.Tensor:
-            flat = value.reshape(value.shape[0], -1).index_select(0, rows)
-            return flat.reshape(*index.shape, *value.shape[1:])
-
-        out = frames.apply(gather, batch_size=index.shape)
+        frames = self._frames(index)
+        out = frames.apply(lambda value: gather_rows(value, index), batch_size=index.shape)
         out.set(FRAME_INDEX, index.long())
         return out
+
+    def _frames(self, index: torch.Tensor) -> TensorDictBase:
+        """The stored frames, after checking that ``index`` is in range."""
+        rows = index.reshape(-1)
+        if rows.numel() and (int(rows.min()) < 0 or int(rows.max()) >= len(self)):
+            raise IndexError(f"{type(self).__name__}: index out of range [0, {len(self)})")
+        return self._storage[: len(self)]
+
+
+def is_row_index(index) -> bool:
+    """Whether ``index`` is an integer tensor, which FrameStorage gathers row by row."""
+    return isinstance(index, torch.Tensor) and index.dtype in (torch.int64, torch.int32)
+
+
+def gather_rows(value: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``value[index]`` for an integer ``index`` of any shape, as one ``index_select`` over flattened rows."""
+    flat = value.reshape(value.shape[0], -1).index_select(0, index.reshape(-1))
+    return flat.reshape(*index.shape, *value.shape[1:])
 
 
 class DemoDataset:

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs import Transform
 
+from dp4rl.data.storage import FrameStorage, gather_rows, is_row_index
 from dp4rl.keys import (
     ACTION,
     ACTION_CHUNK,
@@ -22,7 +25,7 @@ from dp4rl.keys import (
     RGB,
 )
 
-__all__ = ["SplitWindow"]
+__all__ = ["SplitWindow", "WindowStorage"]
 
 _NEXT_FRAME_KEYS = (RGB, DEPTH, INTRINSICS, CAM_TO_WORLD)
 
@@ -101,41 +104,110 @@ class SplitWindow(Transform):
             raise ValueError(
                 f"SplitWindow: expected a [B, L] window of frames, got batch {list(tensordict.shape)}"
             )
-        batch, length = tensordict.shape
-        next_keys = self._next_keys(tensordict)
+        return self.split(
+            lambda key, columns: tensordict.get(key)[:, columns],
+            tensordict.shape,
+            list(tensordict.keys()),
+            device=tensordict.device,
+        )
+
+    def split(
+        self,
+        read: Callable[[NestedKey, int | slice], Any],
+        shape: Sequence[int],
+        keys: Sequence[NestedKey],
+        *,
+        device: torch.device | None = None,
+    ) -> TensorDict:
+        """The training batch of a ``[B, L]`` window read leaf by leaf, only the columns it keeps.
+
+        Args:
+            read (callable): ``read(key, columns)`` -> the window's ``key`` at ``columns`` (an int or
+                a slice of the ``L`` columns), ``[B, ...]`` or ``[B, len(columns), ...]``.
+            shape (sequence of int): ``(B, L)``.
+            keys (sequence of NestedKey): the window's keys (``frame_index`` among them for next frames).
+            device (torch.device, optional): the batch's device.
+        """
+        batch, length = shape
+        next_keys = self._next_keys(keys)
         needed = self.horizon + bool(next_keys)
         if length != needed:
             raise ValueError(
                 f"SplitWindow: windows of {length} frames, need {needed} (horizon={self.horizon}"
                 f"{', plus the next frame' if next_keys else ''})"
             )
-        observed = tensordict[:, : self.n_obs_steps]
+        observed = slice(0, self.n_obs_steps)
         out = TensorDict(
-            {key: observed.get(key) for key in self._obs_keys(tensordict)},
-            batch_size=[batch],
-            device=tensordict.device,
+            {key: read(key, observed) for key in self._obs_keys(keys)}, batch_size=[batch], device=device
         )
-        out.set(ACTION_CHUNK, tensordict.get(self.action_key)[:, : self.horizon])
+        out.set(ACTION_CHUNK, read(self.action_key, slice(0, self.horizon)))
         if next_keys:
             for key in next_keys:
-                out.set((NEXT, *((key,) if isinstance(key, str) else key)), tensordict.get(key)[:, -1])
-            rows = tensordict.get(FRAME_INDEX, None)
-            if rows is None:
+                out.set((NEXT, *((key,) if isinstance(key, str) else key)), read(key, -1))
+            if FRAME_INDEX not in keys:
                 raise KeyError(
                     f"SplitWindow: next-frame windows need {FRAME_INDEX!r} to tell a stored next frame from "
                     "a padded one (FrameStorage adds it)"
                 )
-            out.set(NEXT_FRAME_VALID, rows[:, -1] == rows[:, self.n_obs_steps - 1] + 1)
-        out.set(self.episode_key, tensordict.get(self.episode_key)[:, 0])
+            last_observed, following = read(FRAME_INDEX, self.n_obs_steps - 1), read(FRAME_INDEX, -1)
+            out.set(NEXT_FRAME_VALID, following == last_observed + 1)
+        out.set(self.episode_key, read(self.episode_key, 0))
         return out
 
-    def _obs_keys(self, tensordict: TensorDictBase) -> list[NestedKey]:
+    def _obs_keys(self, keys: Sequence[NestedKey]) -> list[NestedKey]:
         if self.obs_keys is not None:
             return self.obs_keys
         ignored = (self.action_key, self.episode_key, FRAME_INDEX, FINAL_FRAME)
-        return [key for key in tensordict.keys() if key not in ignored]
+        return [key for key in keys if key not in ignored]
 
-    def _next_keys(self, tensordict: TensorDictBase) -> list[NestedKey]:
+    def _next_keys(self, keys: Sequence[NestedKey]) -> list[NestedKey]:
         if self.next_keys is not None:
             return self.next_keys
-        return [key for key in _NEXT_FRAME_KEYS if key in tensordict.keys()]
+        return [key for key in _NEXT_FRAME_KEYS if key in keys]
+
+
+class WindowStorage(FrameStorage):
+    """A :class:`~dp4rl.data.FrameStorage` whose gather of ``[B, L]`` windows is the training batch.
+
+    ``get`` with the ``[B, L]`` frame indices of :class:`~dp4rl.data.PaddedWindowSampler` returns what
+    ``split(FrameStorage.get(windows))`` returns, but gathers only what the batch keeps: the ``To``
+    observed columns of each observation key, the ``H`` actions, the next-frame keys' last column, and
+    of the observation keys only those ``split`` names. A replay buffer over it needs no
+    ``SplitWindow`` transform. Gathering whole ``L = H + 1`` windows to keep ``To = 2`` of their
+    columns copied ~2.5x the bytes (84x84 RGB-D, per-pixel clouds and voxel grids). Any other index
+    (int, slice, a 1D tensor) behaves as in ``FrameStorage``.
+
+    Args:
+        storage (TensorDictBase): the frames, batch ``[N]``.
+        split (SplitWindow): how the gathered windows become the batch.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> frames = TensorDict(agent_pos=torch.arange(6.0).view(6, 1), action=torch.arange(6.0).view(6, 1),
+        ...                     episode=torch.zeros(6, dtype=torch.long), batch_size=[6])
+        >>> storage = WindowStorage(frames, SplitWindow(n_obs_steps=2, horizon=3))
+        >>> batch = storage.get(torch.tensor([[0, 1, 2], [3, 4, 5]]))
+        >>> batch["agent_pos"].flatten().tolist(), batch["action_chunk"].shape
+        ([0.0, 1.0, 3.0, 4.0], torch.Size([2, 3, 1]))
+    """
+
+    def __init__(self, storage: TensorDictBase, split: SplitWindow) -> None:
+        super().__init__(storage)
+        self.split = split
+
+    def get(self, index):
+        if not is_row_index(index) or index.dim() != 2:
+            return super().get(index)
+        frames = self._frames(index)
+
+        def read(key: NestedKey, columns: int | slice):
+            rows = index[:, columns]
+            if key == FRAME_INDEX:
+                return rows.long()
+            value = frames.get(key)
+            if isinstance(value, TensorDictBase):
+                return value.apply(lambda leaf: gather_rows(leaf, rows), batch_size=rows.shape)
+            return gather_rows(value, rows)
+
+        return self.split.split(read, index.shape, [*frames.keys(), FRAME_INDEX], device=frames.device)
