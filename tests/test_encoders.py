@@ -9,6 +9,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
+from dp4rl.geometry import voxelize
 from dp4rl.keys import (
     AGENT_POS,
     CONDITION,
@@ -497,6 +498,39 @@ def test_voxel_encoder_feeds_the_robot_pose_into_its_coarsest_stage():
     assert (volume - moved).abs().mean() > 1e-3  # every voxel hears the pose
     with pytest.raises(ValueError, match="voxel_pose=True needs state_dim"):
         GlobalVoxelEncoder(voxel_pose=True)
+
+
+@pytest.mark.parametrize("bf16", [False, True], ids=["float32", "bfloat16"])
+def test_voxel_encoder_convolves_the_shared_index_channels_once(bf16):
+    torch.manual_seed(0)
+    encoder = GlobalVoxelEncoder(
+        voxel_resolution=V, voxel_pose=True, state_dim=STATE_DIM, global_feature_dim=0, voxel_bf16=bf16
+    )
+    points = torch.rand(4, 300, 3) - 0.5
+    grid = voxelize(points, torch.rand(4, 300, 3), None, ((-0.5, -0.5, -0.5), (0.5, 0.5, 0.5)), V)
+    pose = torch.randn(4, STATE_DIM)
+
+    def run(shared, grid):
+        encoder.zero_grad()
+        encoder._shared = shared
+        volume = encoder._unet(grid, pose)
+        volume.square().mean().backward()
+        return volume.detach(), [p.grad.clone() for p in encoder.parameters()]
+
+    shared = encoder._shared
+    assert shared is not None
+    # voxelize's grids: the index channels convolved once, the same sums in another order
+    (volume, grads), (reference, reference_grads) = run(shared, grid), run(None, grid)
+    tol = 2e-2 if bf16 else 1e-5
+    assert (volume - reference).norm() / reference.norm() < tol
+    for grad, expected in zip(grads, reference_grads, strict=True):
+        assert (grad - expected).norm() <= tol * expected.norm() + 1e-12
+    # a batch whose index channels differ takes the plain convolution
+    other = grid.clone()
+    other[1, 6] += 0.1
+    (volume, grads), (reference, reference_grads) = run(shared, other), run(None, other)
+    assert torch.equal(volume, reference)
+    assert all(torch.equal(a, b) for a, b in zip(grads, reference_grads, strict=True))
 
 
 def test_voxel_encoder_in_bfloat16_autocast_stays_close_to_float32():

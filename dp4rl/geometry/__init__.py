@@ -10,10 +10,18 @@ from dp4rl.geometry.camera import (
 )
 from dp4rl.geometry.quaternion import quat_multiply, quat_normalize, quat_to_rotmat
 from dp4rl.geometry.sampling import farthest_point_sample
-from dp4rl.geometry.voxels import VOXEL_CHANNELS, as_bounds, normalize_to_bounds, trilinear_sample, voxelize
+from dp4rl.geometry.voxels import (
+    VOXEL_CHANNELS,
+    VOXEL_INDEX_CHANNELS,
+    as_bounds,
+    normalize_to_bounds,
+    trilinear_sample,
+    voxelize,
+)
 
 __all__ = [
     "VOXEL_CHANNELS",
+    "VOXEL_INDEX_CHANNELS",
     "as_bounds",
     "farthest_point_sample",
     "invert_rigid",

@@ -14,10 +14,12 @@ import torch.nn.functional as F
 
 from dp4rl.geometry import numba_trilinear
 
-__all__ = ["VOXEL_CHANNELS", "as_bounds", "normalize_to_bounds", "trilinear_sample", "voxelize"]
+__all__ = ["VOXEL_CHANNELS", "VOXEL_INDEX_CHANNELS", "as_bounds", "normalize_to_bounds", "trilinear_sample", "voxelize"]
 
 #: mean xyz normalized to [-1, 1] over the box (3), mean rgb (3), voxel index / (V - 1) (3), occupancy (1).
 VOXEL_CHANNELS = 10
+#: The voxel-index channels: the same in every grid of one resolution.
+VOXEL_INDEX_CHANNELS = slice(6, 9)
 
 
 def as_bounds(

@@ -6,12 +6,13 @@ import functools
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from dp4rl.checks import check_tensor
-from dp4rl.geometry import VOXEL_CHANNELS
+from dp4rl.geometry import VOXEL_CHANNELS, VOXEL_INDEX_CHANNELS
 from dp4rl.keys import AGENT_POS, FEATURE_VOLUME, GLOBAL_FEAT, VOXEL_GRID
 
 __all__ = ["GlobalVoxelEncoder"]
@@ -24,6 +25,10 @@ def _norm(kind: str, channels: int, group_channels: int) -> nn.Module:
     if kind == "group":
         return nn.GroupNorm(max(1, channels // group_channels), channels)
     return nn.BatchNorm3d(channels)
+
+
+def _same_in_every_grid(channels: torch.Tensor) -> bool:
+    return torch.equal(channels, channels[:1].expand_as(channels))
 
 
 def _conv_block(
@@ -72,6 +77,12 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
     points then read the current scene rather than their own.
 
     ``V`` must be divisible by 8 so that the three halvings and doublings land on the same sizes.
+
+    On :func:`~dp4rl.geometry.voxelize`'s 10-channel grids the first convolution treats the three
+    voxel-index channels apart: they are the same in every grid, so their share of the convolution is
+    computed once per call and added to every grid's (the same sum, in another order; 35% of the
+    first convolution's cost, its largest layer). A batch whose index channels differ (a grid from
+    elsewhere) takes the plain convolution.
 
     The paper uses InPlaceABN; here ``voxel_norm`` is ``"group"`` (``GroupNorm`` with ``voxel_group_channels``
     channels per group, the default) or ``"batch"`` (``BatchNorm3d``). GroupNorm is the default
@@ -188,6 +199,9 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         up = functools.partial(_up_block, norm=voxel_norm, group_channels=voxel_group_channels)
         c0, c1, c2, c3 = unet_channels
         self.stem = conv(voxel_channels, c0, 1)
+        self._shared = VOXEL_INDEX_CHANNELS if voxel_channels == VOXEL_CHANNELS else None
+        index_channels = range(VOXEL_CHANNELS)[VOXEL_INDEX_CHANNELS]
+        self._varying = [c for c in range(voxel_channels) if c not in index_channels]
         self.down = nn.ModuleList(
             nn.Sequential(conv(c_in, c_out, 2), conv(c_out, c_out, 1))
             for c_in, c_out in ((c0, c1), (c1, c2), (c2, c3))
@@ -245,12 +259,28 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
             tensordict.set(self.out_keys_source[1], feature.expand(*frames_shape, self.out_dim))
         return tensordict
 
+    def _stem(self, grid: torch.Tensor, layout: torch.memory_format) -> torch.Tensor:
+        """The first conv block, the channels shared by every grid convolved once (see the class doc)."""
+        shared, varying = self._shared, self._varying
+        if shared is None or grid.shape[0] < 2 or not _same_in_every_grid(grid[:, shared]):
+            return self.stem(grid.contiguous(memory_format=layout))
+        conv = self.stem[0]
+        # Gathered along the last dim of the channels-last view: one copy, already in that layout.
+        own = grid.permute(0, 2, 3, 4, 1)[..., varying].permute(0, 4, 1, 2, 3)
+        if layout == torch.contiguous_format:
+            own = own.contiguous()
+        common = grid[:1, shared].contiguous(memory_format=layout)
+        x = F.conv3d(own, conv.weight[:, varying], None, conv.stride, conv.padding) + F.conv3d(
+            common, conv.weight[:, shared], None, conv.stride, conv.padding
+        )
+        return self.stem[1:](x)
+
     def _unet(self, grid: torch.Tensor, pose: torch.Tensor | None) -> torch.Tensor:
         """``grid [N, C_in, V, V, V]`` (and ``pose [N, S]``) ``-> [N, volume_channels, V, V, V]``."""
         # Channels-last: oneDNN's float32 3D convolutions (and their backward) run ~1.5x faster in it
         # on CPU; its bfloat16 ones are faster channels-first.
         layout = torch.contiguous_format if self.voxel_bf16 else torch.channels_last_3d
-        x = self.stem(grid.contiguous(memory_format=layout))
+        x = self._stem(grid, layout)
         skips = [x]
         for stage in self.down:
             x = stage(x)
