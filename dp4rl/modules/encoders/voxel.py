@@ -31,11 +31,33 @@ def _same_in_every_grid(channels: torch.Tensor) -> bool:
     return torch.equal(channels, channels[:1].expand_as(channels))
 
 
+class _Conv3d(nn.Conv3d):
+    """``nn.Conv3d`` that takes oneDNN's kernel at batch 1 in inference on CPU.
+
+    PyTorch's CPU heuristic sends a batch of one to its im2col path (``slow_conv3d``), which for the
+    first 3x3x3 layer at ``V = 16`` is ~5x slower than oneDNN's (1.3 vs 0.25 ms, one thread): a
+    control step encodes one frame. Same parameters and state dict as ``nn.Conv3d``.
+    """
+
+    def _conv_forward(self, input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        if (
+            input.shape[0] == 1
+            and not torch.is_grad_enabled()
+            and input.device.type == "cpu"
+            and input.dtype == torch.float32
+            and weight.dtype == torch.float32
+            and self.padding_mode == "zeros"
+            and torch.backends.mkldnn.is_available()
+        ):
+            return torch.mkldnn_convolution(input, weight, bias, self.padding, self.stride, self.dilation, self.groups)
+        return super()._conv_forward(input, weight, bias)
+
+
 def _conv_block(
     in_channels: int, out_channels: int, stride: int, norm: str, group_channels: int
 ) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
+        _Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
         _norm(norm, out_channels, group_channels),
         nn.ReLU(inplace=True),
     )
