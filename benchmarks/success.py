@@ -53,7 +53,8 @@ EVAL_EPISODES = 20
 EVAL_MAX_STEPS = {"lift": 80, "stack": 160, "door": 180, "can": 280}
 # Pinned here rather than read from the preset, so that a preset change cannot split a resumed grid
 # into two budgets. The deformation warm-up keeps the preset's share of a run (500 of 1200 updates).
-PINNED = ["optim.lr=1e-4", "preset.batch_size=16", "preset.world_model.warmup_steps=250"]
+# eval.workers=1: the grid runs its cells side by side, one core each.
+PINNED = ["optim.lr=1e-4", "preset.batch_size=16", "preset.world_model.warmup_steps=250", "eval.workers=1"]
 
 # The paper's component ablation (its Table 5) on one task: the DP4 encoder (points + voxels + state)
 # throughout, the world-model terms switched on one group at a time. "+dynamics" is the full DP4 cell

@@ -85,7 +85,7 @@ EVAL_EPISODES = 20  # DP3's
 EVAL_MAX_STEPS = dict.fromkeys(TASKS, 200)  # DP3's MetaWorld episode length
 # As in success.py: pinned here so a preset change cannot split a resumed grid into two budgets; the
 # deformation warm-up keeps the cpu preset's share of a run (500 of 1200 updates).
-PINNED = ["optim.lr=1e-4", "preset.batch_size=16", "preset.world_model.warmup_steps=625"]
+PINNED = ["optim.lr=1e-4", "preset.batch_size=16", "preset.world_model.warmup_steps=625", "eval.workers=1"]
 
 GRID = Settings(
     TASKS,

@@ -45,7 +45,7 @@ eval:
   seed: 100000                       # held out: demos use seeds data.seed .. data.seed + attempts
   max_steps: ${task.max_steps}
   videos: 2                          # episodes recorded per evaluation (mp4 with imageio-ffmpeg, else GIF)
-  workers: 1                         # evaluation processes (TorchRL MultiAsyncCollector); 1 = this process
+  workers: ${preset.eval_workers}    # evaluation processes (TorchRL MultiAsyncCollector); 1 = this process
 
 logger:
   backend: csv            # csv | tensorboard | wandb

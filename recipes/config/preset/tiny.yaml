@@ -7,6 +7,7 @@ batch_size: 4
 num_updates: 4
 eval_every: 2
 eval_episodes: 1
+eval_workers: 1  # evaluation env processes (eval.workers)
 voxel_bounds: workspace
 precompute_transforms: true
 lr_warmup_steps: 2
