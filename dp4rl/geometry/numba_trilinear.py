@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 
 import numba
+import numpy as np
 import torch
 
 __all__ = ["sample"]
@@ -34,71 +35,70 @@ def _corner(coord, size):
     return int(lower), coord - lower
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _corners(volume, coords, m, n, cells, weights, slopes):
+    """The corners of point ``(m, n)`` inside the volume: fills ``cells[k]`` (x, y, z), ``weights[k]``
+    and ``slopes[k]`` (the weight's derivative along x, y, z) and returns how many there are (<= 8)."""
+    sizes = volume.shape[1:4]
+    count = 0
+    x0, tx = _corner(coords[m, n, 0], sizes[0])
+    y0, ty = _corner(coords[m, n, 1], sizes[1])
+    z0, tz = _corner(coords[m, n, 2], sizes[2])
+    for dx in range(2):
+        xi = x0 + dx
+        if xi < 0 or xi >= sizes[0]:
+            continue
+        wx, sx = (tx, 1.0) if dx else (1.0 - tx, -1.0)
+        for dy in range(2):
+            yi = y0 + dy
+            if yi < 0 or yi >= sizes[1]:
+                continue
+            wy, sy = (ty, 1.0) if dy else (1.0 - ty, -1.0)
+            for dz in range(2):
+                zi = z0 + dz
+                if zi < 0 or zi >= sizes[2]:
+                    continue
+                wz, sz = (tz, 1.0) if dz else (1.0 - tz, -1.0)
+                cells[count, 0], cells[count, 1], cells[count, 2] = xi, yi, zi
+                weights[count] = wx * wy * wz
+                slopes[count, 0], slopes[count, 1], slopes[count, 2] = sx * wy * wz, wx * sy * wz, wx * wy * sz
+                count += 1
+    return count
+
+
 @numba.njit(cache=True, nogil=True)
 def _forward_kernel(volume, coords, out):
     """``out[m, n, c] = sum of the 8 corners' weight * volume[m, corner, c]`` (zero outside)."""
-    num_volumes, size_x, size_y, size_z, channels = volume.shape
-    for m in range(num_volumes):
+    cells, weights, slopes = np.empty((8, 3), np.int64), np.empty(8), np.empty((8, 3))
+    for m in range(volume.shape[0]):
         for n in range(coords.shape[1]):
-            x0, tx = _corner(coords[m, n, 0], size_x)
-            y0, ty = _corner(coords[m, n, 1], size_y)
-            z0, tz = _corner(coords[m, n, 2], size_z)
-            for dx in range(2):
-                xi = x0 + dx
-                if xi < 0 or xi >= size_x:
-                    continue
-                wx = tx if dx else 1.0 - tx
-                for dy in range(2):
-                    yi = y0 + dy
-                    if yi < 0 or yi >= size_y:
-                        continue
-                    wxy = wx * (ty if dy else 1.0 - ty)
-                    for dz in range(2):
-                        zi = z0 + dz
-                        if zi < 0 or zi >= size_z:
-                            continue
-                        w = wxy * (tz if dz else 1.0 - tz)
-                        for c in range(channels):
-                            out[m, n, c] += w * volume[m, xi, yi, zi, c]
+            for k in range(_corners(volume, coords, m, n, cells, weights, slopes)):
+                xi, yi, zi, w = cells[k, 0], cells[k, 1], cells[k, 2], weights[k]
+                for c in range(volume.shape[4]):
+                    out[m, n, c] += w * volume[m, xi, yi, zi, c]
 
 
 @numba.njit(cache=True, nogil=True)
 def _backward_kernel(volume, coords, grad_out, grad_volume, grad_coords, need_volume, need_coords):
     """Accumulates ``grad_volume`` (the forward's weights scattered) and ``grad_coords`` (each corner's
     value times the derivative of its weight), each only when asked."""
-    num_volumes, size_x, size_y, size_z, channels = volume.shape
-    for m in range(num_volumes):
+    cells, weights, slopes = np.empty((8, 3), np.int64), np.empty(8), np.empty((8, 3))
+    channels = volume.shape[4]
+    for m in range(volume.shape[0]):
         for n in range(coords.shape[1]):
-            x0, tx = _corner(coords[m, n, 0], size_x)
-            y0, ty = _corner(coords[m, n, 1], size_y)
-            z0, tz = _corner(coords[m, n, 2], size_z)
             gx = gy = gz = 0.0
-            for dx in range(2):
-                xi = x0 + dx
-                if xi < 0 or xi >= size_x:
-                    continue
-                wx, sx = (tx, 1.0) if dx else (1.0 - tx, -1.0)
-                for dy in range(2):
-                    yi = y0 + dy
-                    if yi < 0 or yi >= size_y:
-                        continue
-                    wy, sy = (ty, 1.0) if dy else (1.0 - ty, -1.0)
-                    for dz in range(2):
-                        zi = z0 + dz
-                        if zi < 0 or zi >= size_z:
-                            continue
-                        wz, sz = (tz, 1.0) if dz else (1.0 - tz, -1.0)
-                        if need_volume:
-                            w = wx * wy * wz
-                            for c in range(channels):
-                                grad_volume[m, xi, yi, zi, c] += w * grad_out[m, n, c]
-                        if need_coords:
-                            value = 0.0
-                            for c in range(channels):
-                                value += grad_out[m, n, c] * volume[m, xi, yi, zi, c]
-                            gx += value * sx * wy * wz
-                            gy += value * wx * sy * wz
-                            gz += value * wx * wy * sz
+            for k in range(_corners(volume, coords, m, n, cells, weights, slopes)):
+                xi, yi, zi, w = cells[k, 0], cells[k, 1], cells[k, 2], weights[k]
+                if need_volume:
+                    for c in range(channels):
+                        grad_volume[m, xi, yi, zi, c] += w * grad_out[m, n, c]
+                if need_coords:
+                    value = 0.0
+                    for c in range(channels):
+                        value += grad_out[m, n, c] * volume[m, xi, yi, zi, c]
+                    gx += value * slopes[k, 0]
+                    gy += value * slopes[k, 1]
+                    gz += value * slopes[k, 2]
             if need_coords:
                 grad_coords[m, n, 0] = gx
                 grad_coords[m, n, 1] = gy
