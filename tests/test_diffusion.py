@@ -96,6 +96,19 @@ def test_conditioned_on_equals_forward_and_condition_matters():
     assert not torch.allclose(unet(sample, steps, cond), unet(sample, steps + 1, cond))
 
 
+def test_precomputed_step_films_equal_the_per_step_ones():
+    unet = _unet()
+    sample, cond = torch.randn(3, 4, 3), torch.randn(3, 8)
+    loop = unet.conditioned_on(cond, timesteps=[90, 40, 0])
+    assert sorted(loop.keywords["step_films"]) == [0, 40, 90]
+    for t in (90, 40, 0):
+        torch.testing.assert_close(loop(sample, t), unet(sample, t, cond))
+    # A step outside the precomputed ones, or a per-sample tensor of steps, is computed as before.
+    torch.testing.assert_close(loop(sample, 7), unet(sample, 7, cond))
+    steps = torch.tensor([90, 5, 0])
+    torch.testing.assert_close(loop(sample, steps), unet(sample, steps, cond))
+
+
 
 def test_denoising_loop_reuses_its_conv_taps_only_while_the_weights_are_unchanged():
     unet = _unet()

@@ -110,14 +110,15 @@ class DiffusionActor(TensorDictModuleBase):
     def sample(self, cond: torch.Tensor, *, generator: torch.Generator | None = None) -> torch.Tensor:
         """DDIM-samples a chunk ``[..., H, A]`` in action units from ``cond [..., C]``."""
         check_tensor(str(self.in_keys[0]), cond, (self.unet.cond_dim,), floating=True)
-        denoise = self.unet.conditioned_on(cond)
+        timesteps = self.scheduler.inference_timesteps(self.num_inference_steps).tolist()
+        denoise = self.unet.conditioned_on(cond, timesteps)
         x = torch.randn(
             (*cond.shape[:-1], self.horizon, self.unet.action_dim),
             generator=generator,
             device=cond.device,
             dtype=cond.dtype,
         )
-        for t in self.scheduler.inference_timesteps(self.num_inference_steps).tolist():
+        for t in timesteps:
             x = self.scheduler.step(denoise(x, t), t, x, num_inference_steps=self.num_inference_steps)
         return self.action_normalizer.denormalize(x)
 

@@ -133,6 +133,9 @@ class ConditionalUnet1D(nn.Module):
         >>> denoise = unet.conditioned_on(torch.randn(2, 32))  # reused across denoising steps
         >>> denoise(torch.randn(2, 4, 7), torch.tensor([3, 7])).shape
         torch.Size([2, 4, 7])
+        >>> loop = unet.conditioned_on(torch.randn(2, 32), timesteps=[90, 80])  # steps' FiLM shares precomputed
+        >>> loop(torch.randn(2, 4, 7), 90).shape
+        torch.Size([2, 4, 7])
         >>> unet(torch.randn(2, 6, 7), 10, torch.randn(2, 32))
         Traceback (most recent call last):
         ...
@@ -219,17 +222,34 @@ class ConditionalUnet1D(nn.Module):
         return self.conditioned_on(cond)(sample, timestep)
 
     def conditioned_on(
-        self, cond: torch.Tensor
+        self, cond: torch.Tensor, timesteps: Sequence[int] | None = None
     ) -> Callable[[torch.Tensor, int | torch.Tensor], torch.Tensor]:
         """Returns ``denoise(sample, timestep)`` for a fixed ``cond [..., C]``.
 
         The condition's share of every FiLM layer is computed here once, so a denoising loop over the
         same ``cond`` only pays for the step's share at each step; the convolutions' used taps are
-        copied once per loop too (kept until ``denoise`` is dropped).
+        copied once per loop too (kept until ``denoise`` is dropped). With ``timesteps``, the integer
+        steps the loop will visit, the steps' shares are computed here too, in one batched product: at
+        batch 1 the step encoder and the step's FiLM layer otherwise read their weights at every step.
         """
         check_tensor("cond", cond, (self.cond_dim,), floating=True)
         cond_film = self.film_cond(nn.functional.mish(cond.reshape(-1, self.cond_dim)))
-        return functools.partial(self._denoise, cond_film=cond_film, batch_shape=cond.shape[:-1], taps={})
+        step_films = {}
+        if timesteps is not None:
+            steps = torch.as_tensor(timesteps, device=cond.device).reshape(-1)
+            step_films = dict(zip(steps.tolist(), self._step_film(steps), strict=True))
+        return functools.partial(
+            self._denoise,
+            cond_film=cond_film,
+            step_films=step_films,
+            batch_shape=cond.shape[:-1],
+            taps={},
+        )
+
+    def _step_film(self, timesteps: torch.Tensor) -> torch.Tensor:
+        """The diffusion steps' share of every FiLM layer, ``[N] -> [N, sum(film sizes)]``."""
+        step = self.step_encoder(_step_embedding(timesteps, self.step_embed_dim))
+        return self.film_step(nn.functional.mish(step))
 
     def _denoise(
         self,
@@ -237,6 +257,7 @@ class ConditionalUnet1D(nn.Module):
         timestep: int | torch.Tensor,
         *,
         cond_film: torch.Tensor,
+        step_films: dict[int, torch.Tensor],
         batch_shape: torch.Size,
         taps: dict,
     ) -> torch.Tensor:
@@ -248,9 +269,11 @@ class ConditionalUnet1D(nn.Module):
         horizon = sample.shape[-2]
         self.check_horizon(horizon)
         x = sample.reshape(-1, horizon, self.action_dim).transpose(1, 2)
-        timesteps = torch.as_tensor(timestep, device=sample.device).expand(batch_shape).reshape(-1)
-        step = self.step_encoder(_step_embedding(timesteps, self.step_embed_dim))
-        films = iter((self.film_step(nn.functional.mish(step)) + cond_film).split(self._film_sizes, dim=-1))
+        step_film = step_films.get(timestep) if isinstance(timestep, int) else None
+        if step_film is None:
+            timesteps = torch.as_tensor(timestep, device=sample.device).expand(batch_shape).reshape(-1)
+            step_film = self._step_film(timesteps)
+        films = iter((step_film + cond_film).split(self._film_sizes, dim=-1))
 
         skips = []
         for level, (block_a, block_b) in enumerate(self.down_blocks):
