@@ -85,6 +85,25 @@ def test_same_conv_skipping_padding_taps_is_exact(length):
         x, conv.weight.double().permute(1, 2, 0), conv.bias.double(), padding=2
     )  # every tap, zero padding
     torch.testing.assert_close(conv.double()(x), full, rtol=0, atol=1e-12)
+    with torch.no_grad():  # inference takes conv1d, training a matrix product: the same output
+        torch.testing.assert_close(conv(x), full, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("length", [1, 2, 4])
+def test_same_conv_training_gradients_equal_conv1d(length):
+    conv = _SameConv1d(6, 5, kernel_size=5).double()
+    x = torch.randn(3, 6, length, dtype=torch.float64, requires_grad=True)
+    out = conv(x)
+    grads = torch.autograd.grad(out, [x, conv.weight, conv.bias], torch.ones_like(out))
+    weight = conv.weight.detach().permute(1, 2, 0).requires_grad_()
+    bias = conv.bias.detach().requires_grad_()
+    x_ref = x.detach().requires_grad_()
+    ref = nn.functional.conv1d(x_ref, weight, bias, padding=2)
+    ref_grads = torch.autograd.grad(ref, [x_ref, weight, bias], torch.ones_like(ref))
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
+    torch.testing.assert_close(grads[0], ref_grads[0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(grads[1], ref_grads[1].permute(2, 0, 1), rtol=0, atol=1e-12)
+    torch.testing.assert_close(grads[2], ref_grads[2], rtol=0, atol=1e-12)
 
 
 def test_conditioned_on_equals_forward_and_condition_matters():
@@ -123,8 +142,9 @@ def test_denoising_loop_reuses_its_conv_taps_only_while_the_weights_are_unchange
             if isinstance(module, _SameConv1d):
                 module.weight.mul_(2.0)  # an in-place update, as an optimizer step or an EMA makes
         updated = denoise(sample, 5)
+        fresh = unet(sample, 5, cond)
     assert torch.equal(first, again)
-    torch.testing.assert_close(updated, unet(sample, 5, cond), rtol=0, atol=0)
+    torch.testing.assert_close(updated, fresh, rtol=0, atol=0)
     assert not torch.allclose(updated, first)
 
 # ----- NoiseScheduler vs diffusers ---------------------------------------------------------------------

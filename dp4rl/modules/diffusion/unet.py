@@ -61,7 +61,14 @@ class _SameConv1d(nn.Module):
             weight = self.weight[half - reach : half + reach + 1].permute(1, 2, 0).contiguous()
             if taps is not None:
                 taps[key] = weight
-        return nn.functional.conv1d(x, weight, self.bias, padding=reach)
+        if not (torch.is_grad_enabled() and x.device.type == "cpu"):
+            return nn.functional.conv1d(x, weight, self.bias, padding=reach)
+        # Training on CPU: one GEMM over batch and horizon, whose backward is one GEMM per input too;
+        # conv1d's CPU path runs an im2col and a GEMM per sample. The UNet's training step at batch 16 is
+        # ~10% faster this way; at batch-1 inference conv1d is the faster (both measured interleaved).
+        padded = nn.functional.pad(x, (reach, reach)) if reach else x
+        columns = padded.unfold(-1, 2 * reach + 1, 1).transpose(1, 2).flatten(2)  # [B, L, C * taps]
+        return nn.functional.linear(columns, weight.flatten(1), self.bias).transpose(1, 2)
 
 
 class _ConvNormMish(nn.Sequential):
