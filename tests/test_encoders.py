@@ -626,3 +626,18 @@ def test_volume_dropout_drops_whole_frames_in_training_only():
     assert 0.3 < dropped.float().mean() < 0.7
     with pytest.raises(ValueError, match="volume_dropout: expected a probability"):
         LocalPointEncoder(volume_channels=16, point_bounds=UNIT_BOX, volume_dropout=1.0)
+
+
+def test_max_pool_is_max_in_both_modes_and_keeps_max_gradient():
+    from dp4rl.modules.encoders.pooling import max_pool
+
+    x = torch.randn(2, 3, 50, 8, dtype=torch.float64, requires_grad=True)
+    expected = x.detach().max(dim=-2).values
+    with torch.inference_mode():
+        assert torch.equal(max_pool(x.detach(), dim=-2), expected)  # amax, no indices
+    pooled = max_pool(x, dim=-2)
+    assert torch.equal(pooled.detach(), expected)
+    (grad,) = torch.autograd.grad(pooled.sum(), x)
+    # max's backward: one unit of gradient per output, at its argmax.
+    assert torch.equal(grad.sum(dim=-2), torch.ones_like(expected))
+    assert torch.equal(grad, (x == expected.unsqueeze(-2)).double())

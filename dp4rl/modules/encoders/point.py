@@ -13,6 +13,7 @@ from torch import nn
 from dp4rl.checks import check_tensor
 from dp4rl.geometry import as_bounds, normalize_to_bounds, trilinear_sample
 from dp4rl.keys import FEATURE_VOLUME, LOCAL_FEAT, POINT_CLOUD
+from dp4rl.modules.encoders.pooling import max_pool
 
 __all__ = ["LocalPointEncoder"]
 
@@ -146,7 +147,6 @@ class LocalPointEncoder(TensorDictModuleBase):
                 keep = torch.rand(sampled.shape[:-2], device=sampled.device) >= self.volume_dropout
                 sampled = sampled * (keep[..., None, None] / (1.0 - self.volume_dropout))
             inputs = torch.cat((inputs, self.volume_gate * sampled), dim=-1)
-        # max's backward scatters into one point per channel; amax's compares all points again.
-        pooled = self.point_mlp(inputs).max(dim=-2).values
+        pooled = max_pool(self.point_mlp(inputs), dim=-2)
         tensordict.set(self.out_keys_source[0], self.projection(pooled))
         return tensordict

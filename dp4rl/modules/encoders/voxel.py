@@ -14,6 +14,7 @@ from torch import nn
 from dp4rl.checks import check_tensor
 from dp4rl.geometry import VOXEL_CHANNELS, VOXEL_INDEX_CHANNELS
 from dp4rl.keys import AGENT_POS, FEATURE_VOLUME, GLOBAL_FEAT, VOXEL_GRID
+from dp4rl.modules.encoders.pooling import max_pool
 
 __all__ = ["GlobalVoxelEncoder"]
 
@@ -275,8 +276,7 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
             volume = self._unet(flat, pose).float()
         tensordict.set(self.out_keys_source[0], volume.reshape(*batch_shape, *volume.shape[1:]))
         if self.global_projection is not None:
-            # max's backward scatters into one voxel per channel; amax's compares the whole volume again.
-            pooled = volume.flatten(2).max(dim=-1).values
+            pooled = max_pool(volume.flatten(2), dim=-1)
             feature = self.global_projection(pooled).reshape(*batch_shape, self.out_dim)
             tensordict.set(self.out_keys_source[1], feature.expand(*frames_shape, self.out_dim))
         return tensordict
