@@ -127,7 +127,7 @@ def write_report(
         f"{os.cpu_count()} CPUs, Python {platform.python_version()}; load average at the end: {load}",
         f"- commit: {report.git_commit([out, plot])}",
         report.wall_time(cells, wall, workers),
-        f"- budget per cell: preset `{settings.preset}`, {settings.num_demos} demos per task (one demo set per task, shared "
+        f"- budget per cell: preset `{settings.preset}`, demos {settings.num_demos} (one demo set per task, shared "
         f"by every method and seed), updates {settings.updates}, evaluation every {settings.eval_every} "
         f"updates on {settings.eval_episodes} held-out seeded episodes (capped at {settings.eval_max_steps} "
         f"steps), seeds {list(settings.seeds)}",

@@ -34,9 +34,10 @@ class Settings:
     Args:
         tasks, methods (tuple of str): recipe config names (``task=...``, ``encoder=...``).
         seeds (tuple of int): the ``seed`` of each cell.
-        num_demos (int): demos per task (one demo folder per task, shared by every method and seed).
+        num_demos (int or dict of str to int): demos, of every task or per task (one demo folder per
+            task, shared by every method and seed).
         updates (dict of str to int): updates per task.
-        eval_every (int): updates between evaluations.
+        eval_every (int or dict of str to int): updates between evaluations, of every task or per task.
         eval_episodes (int): held-out seeded episodes per evaluation.
         eval_max_steps (dict of str to int): the evaluation episode cap per task.
         pinned (tuple of str, optional): overrides of every cell that keep a resumed grid on one budget.
@@ -58,9 +59,9 @@ class Settings:
     tasks: tuple[str, ...]
     methods: tuple[str, ...]
     seeds: tuple[int, ...]
-    num_demos: int
+    num_demos: int | dict[str, int]
     updates: dict[str, int]
-    eval_every: int
+    eval_every: int | dict[str, int]
     eval_episodes: int
     eval_max_steps: dict[str, int]
     pinned: tuple[str, ...] = ()
@@ -74,10 +75,19 @@ class Settings:
         if self.ablation and self.ablation_task is None:
             raise ValueError(f"Settings: ablation rows {list(self.ablation)} need an ablation_task")
         tasks = [*self.tasks, *([self.ablation_task] if self.ablation else [])]
-        for name in ("updates", "eval_max_steps"):
-            missing = [task for task in tasks if task not in getattr(self, name)]
+        for name in ("updates", "eval_max_steps", "num_demos", "eval_every"):
+            value = getattr(self, name)
+            missing = [task for task in tasks if isinstance(value, dict) and task not in value]
             if missing:
                 raise ValueError(f"Settings: {name} has no entry for the task(s) {missing}")
+
+    def demos(self, task: str) -> int:
+        """The number of demos of ``task``."""
+        return self.num_demos[task] if isinstance(self.num_demos, dict) else self.num_demos
+
+    def every(self, task: str) -> int:
+        """The updates between evaluations of ``task``."""
+        return self.eval_every[task] if isinstance(self.eval_every, dict) else self.eval_every
 
 
 @dataclass
@@ -143,9 +153,9 @@ def make_cells(settings: Settings, root: Path) -> tuple[list[Cell], dict[str, li
             f"preset={settings.preset}",
             f"run_dir={root / name}",
             f"data.root={root / 'demos' / task}",
-            f"data.num_demos={settings.num_demos}",
+            f"data.num_demos={settings.demos(task)}",
             f"preset.num_updates={settings.updates[task]}",
-            f"preset.eval_every={settings.eval_every}",
+            f"preset.eval_every={settings.every(task)}",
             f"preset.eval_episodes={settings.eval_episodes}",
             f"eval.max_steps={settings.eval_max_steps[task]}",
             f"eval.videos={settings.eval_videos}",
