@@ -129,23 +129,33 @@ def test_precomputed_step_films_equal_the_per_step_ones():
 
 
 
-def test_denoising_loop_reuses_its_conv_taps_only_while_the_weights_are_unchanged():
+def test_sampling_keeps_each_convs_taps_only_while_the_weights_are_unchanged():
     unet = _unet()
     sample, cond = torch.randn(2, 4, 3), torch.randn(2, 8)
-    denoise = unet.conditioned_on(cond)
+    convs = [m for m in unet.modules() if isinstance(m, _SameConv1d)]
     with torch.no_grad():
-        first = denoise(sample, 5)
-        copies = len(denoise.keywords["taps"])
-        again = denoise(sample, 5)
-        assert len(denoise.keywords["taps"]) == copies > 0  # the second step made no new copy
-        for module in unet.modules():
-            if isinstance(module, _SameConv1d):
-                module.weight.mul_(2.0)  # an in-place update, as an optimizer step or an EMA makes
-        updated = denoise(sample, 5)
-        fresh = unet(sample, 5, cond)
+        first = unet.conditioned_on(cond)(sample, 5)
+        kept = [conv._kept[3] for conv in convs]
+        again = unet.conditioned_on(cond)(sample, 5)  # a new loop, the same weights: no new copy
+        assert all(conv._kept[3] is copy for conv, copy in zip(convs, kept, strict=True))
+        for conv in convs:
+            conv.weight.mul_(2.0)  # an in-place update, as an optimizer step or an EMA makes
+        updated = unet.conditioned_on(cond)(sample, 5)
+        assert all(conv._kept[3] is not copy for conv, copy in zip(convs, kept, strict=True))
+        kept = [conv._kept[3] for conv in convs]
+        for conv in convs:  # new storage (as a device or dtype move makes), its version back at 0
+            conv.weight.data = conv.weight.data.clone() * 0.5
+        restored = unet.conditioned_on(cond)(sample, 5)
+        assert all(conv._kept[3] is not copy for conv, copy in zip(convs, kept, strict=True))
     assert torch.equal(first, again)
-    torch.testing.assert_close(updated, fresh, rtol=0, atol=0)
     assert not torch.allclose(updated, first)
+    torch.testing.assert_close(restored, first)
+    # Under autograd nothing is kept: the copy is part of the graph of each call.
+    for conv in convs:
+        conv._kept = None
+    unet(sample, 5, cond).sum().backward()
+    assert all(conv._kept is None for conv in convs)
+
 
 # ----- NoiseScheduler vs diffusers ---------------------------------------------------------------------
 

@@ -38,9 +38,11 @@ class _SameConv1d(nn.Module):
     stored tap-major, ``[kernel_size, out, in]``, so the used taps are one contiguous block and batch-1
     inference (bound by reading weights) only reads those. Initialized like ``nn.Conv1d``.
 
-    The used taps, ``[out, in, taps]``, are not contiguous in that layout and the convolution copies
-    them at every call; ``taps``, a dict one denoising loop passes to every call, keeps each copy for
-    the loop's later steps (10 DDIM steps made ~55 such copies per step, a fifth of a batch-1 chunk).
+    The used taps, ``[out, in, taps]``, are not contiguous in that layout and the convolution would
+    copy them at every call. Without autograd (sampling) the copy is kept until the weight changes:
+    a DDIM chunk calls every convolution ten times and an evaluation's chunks all read the same
+    weights (the copies were a fifth of a batch-1 chunk made per call, and most of the weights' bytes
+    made once per chunk). With autograd the copy is part of the graph and is made at every call.
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int) -> None:
@@ -50,17 +52,29 @@ class _SameConv1d(nn.Module):
             torch.empty(kernel_size, out_channels, in_channels).uniform_(-bound, bound)
         )
         self.bias = nn.Parameter(torch.empty(out_channels).uniform_(-bound, bound))
+        self._kept: tuple[torch.Tensor, int, int, torch.Tensor] | None = None
 
-    def forward(self, x: torch.Tensor, taps: dict | None = None) -> torch.Tensor:
-        half = self.weight.shape[0] // 2
-        reach = min(half, x.shape[-1] - 1)
-        # The weight's version: a copy made before an in-place update (an optimizer step) is not reused.
-        key = (self, reach, self.weight._version)
-        weight = None if taps is None else taps.get(key)
-        if weight is None:
-            weight = self.weight[half - reach : half + reach + 1].permute(1, 2, 0).contiguous()
-            if taps is not None:
-                taps[key] = weight
+    def _used_taps(self, reach: int) -> torch.Tensor:
+        weight, kept = self.weight, self._kept
+        grad = torch.is_grad_enabled()
+        # The kept alias holds the weight's storage, so a replaced weight (a dtype or device move, a new
+        # Parameter) cannot reuse its address; the version catches in-place updates (optimizer, EMA,
+        # load_state_dict).
+        if grad or kept is None or (kept[0].data_ptr(), kept[1], kept[2]) != (
+            weight.data_ptr(),
+            weight._version,
+            reach,
+        ):
+            half = weight.shape[0] // 2
+            taps = weight[half - reach : half + reach + 1].permute(1, 2, 0).contiguous()
+            if grad:
+                return taps
+            kept = self._kept = (weight.detach(), weight._version, reach, taps)
+        return kept[3]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        reach = min(self.weight.shape[0] // 2, x.shape[-1] - 1)
+        weight = self._used_taps(reach)
         if not (torch.is_grad_enabled() and x.device.type == "cpu"):
             return nn.functional.conv1d(x, weight, self.bias, padding=reach)
         # Training on CPU: one GEMM over batch and horizon, whose backward is one GEMM per input too;
@@ -79,9 +93,9 @@ class _ConvNormMish(nn.Sequential):
             nn.Mish(),
         )
 
-    def forward(self, x: torch.Tensor, taps: dict | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         conv, norm, mish = self
-        return mish(norm(conv(x, taps)))
+        return mish(norm(conv(x)))
 
 
 class _FiLMResidualBlock(nn.Module):
@@ -96,9 +110,9 @@ class _FiLMResidualBlock(nn.Module):
             nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
         )
 
-    def forward(self, x: torch.Tensor, film: torch.Tensor, taps: dict | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
         scale, bias = film.unsqueeze(-1).chunk(2, dim=1)
-        return self.conv_out(self.conv_in(x, taps) * scale + bias, taps) + self.residual(x)
+        return self.conv_out(self.conv_in(x) * scale + bias) + self.residual(x)
 
 
 class ConditionalUnet1D(nn.Module):
@@ -234,8 +248,7 @@ class ConditionalUnet1D(nn.Module):
         """Returns ``denoise(sample, timestep)`` for a fixed ``cond [..., C]``.
 
         The condition's share of every FiLM layer is computed here once, so a denoising loop over the
-        same ``cond`` only pays for the step's share at each step; the convolutions' used taps are
-        copied once per loop too (kept until ``denoise`` is dropped). With ``timesteps``, the integer
+        same ``cond`` only pays for the step's share at each step. With ``timesteps``, the integer
         steps the loop will visit, the steps' shares are computed here too, in one batched product: at
         batch 1 the step encoder and the step's FiLM layer otherwise read their weights at every step.
         """
@@ -250,7 +263,6 @@ class ConditionalUnet1D(nn.Module):
             cond_film=cond_film,
             step_films=step_films,
             batch_shape=cond.shape[:-1],
-            taps={},
         )
 
     def _step_film(self, timesteps: torch.Tensor) -> torch.Tensor:
@@ -266,7 +278,6 @@ class ConditionalUnet1D(nn.Module):
         cond_film: torch.Tensor,
         step_films: dict[int, torch.Tensor],
         batch_shape: torch.Size,
-        taps: dict,
     ) -> torch.Tensor:
         check_tensor("sample", sample, (None, self.action_dim), floating=True)
         if sample.shape[:-2] != batch_shape:
@@ -284,15 +295,15 @@ class ConditionalUnet1D(nn.Module):
 
         skips = []
         for level, (block_a, block_b) in enumerate(self.down_blocks):
-            x = block_b(block_a(x, next(films), taps), next(films), taps)
+            x = block_b(block_a(x, next(films)), next(films))
             if level > 0:
                 skips.append(x)
             if level < len(self.downsamples):
                 x = self.downsamples[level](x)
         for mid in self.mid_blocks:
-            x = mid(x, next(films), taps)
+            x = mid(x, next(films))
         for (block_a, block_b), upsample in zip(self.up_blocks, self.upsamples, strict=True):
             x = torch.cat([x, skips.pop()], dim=1)
-            x = upsample(block_b(block_a(x, next(films), taps), next(films), taps))
+            x = upsample(block_b(block_a(x, next(films)), next(films)))
         final_block, projection = self.final
-        return projection(final_block(x, taps)).transpose(1, 2).reshape(sample.shape)
+        return projection(final_block(x)).transpose(1, 2).reshape(sample.shape)
