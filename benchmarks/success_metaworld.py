@@ -138,8 +138,8 @@ def published_gap(settings: Settings, grid: list[Cell]) -> list[str]:
         ours = 100 * statistics.mean(top5_mean(list(c.success_rates().values())) for c in cells)
         published = PUBLISHED[task]
         delta = ours - published.mean
-        rising, curve = curve_reading(cells, settings.eval_episodes)
-        if abs(delta) <= 100 * 2 * binomial_error(ours / 100, settings.eval_episodes, len(cells)):
+        rising, curve = curve_reading(cells, settings.episodes(task))
+        if abs(delta) <= 100 * 2 * binomial_error(ours / 100, settings.episodes(task), len(cells)):
             reading = "within twice the binomial error of the published number"
         elif delta > 0:
             reading = "above the published number"
@@ -234,7 +234,7 @@ def write_report(
         f"the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())}",
         f"- commit: {report.git_commit([out, plot])}",
         report.wall_time(grid, wall, workers),
-        report.binomial_note(settings.eval_episodes),
+        report.binomial_note(min(settings.episodes(task) for task in settings.tasks)),
         *report.overrides(settings),
         *report.incomplete(grid, "the table holds the finished ones"),
     ]

@@ -38,7 +38,8 @@ class Settings:
             task, shared by every method and seed).
         updates (dict of str to int): updates per task.
         eval_every (int or dict of str to int): updates between evaluations, of every task or per task.
-        eval_episodes (int): held-out seeded episodes per evaluation.
+        eval_episodes (int or dict of str to int): held-out seeded episodes per evaluation, of every
+            task or per task.
         eval_max_steps (dict of str to int): the evaluation episode cap per task.
         pinned (tuple of str, optional): overrides of every cell that keep a resumed grid on one budget.
         extra (tuple of str, optional): further overrides of every cell (sizes of the smoke run).
@@ -62,7 +63,7 @@ class Settings:
     num_demos: int | dict[str, int]
     updates: dict[str, int]
     eval_every: int | dict[str, int]
-    eval_episodes: int
+    eval_episodes: int | dict[str, int]
     eval_max_steps: dict[str, int]
     pinned: tuple[str, ...] = ()
     extra: tuple[str, ...] = ()
@@ -75,7 +76,7 @@ class Settings:
         if self.ablation and self.ablation_task is None:
             raise ValueError(f"Settings: ablation rows {list(self.ablation)} need an ablation_task")
         tasks = [*self.tasks, *([self.ablation_task] if self.ablation else [])]
-        for name in ("updates", "eval_max_steps", "num_demos", "eval_every"):
+        for name in ("updates", "eval_max_steps", "num_demos", "eval_every", "eval_episodes"):
             value = getattr(self, name)
             missing = [task for task in tasks if isinstance(value, dict) and task not in value]
             if missing:
@@ -88,6 +89,10 @@ class Settings:
     def every(self, task: str) -> int:
         """The updates between evaluations of ``task``."""
         return self.eval_every[task] if isinstance(self.eval_every, dict) else self.eval_every
+
+    def episodes(self, task: str) -> int:
+        """The episodes of one evaluation of ``task``."""
+        return self.eval_episodes[task] if isinstance(self.eval_episodes, dict) else self.eval_episodes
 
 
 @dataclass
@@ -156,7 +161,7 @@ def make_cells(settings: Settings, root: Path) -> tuple[list[Cell], dict[str, li
             f"data.num_demos={settings.demos(task)}",
             f"preset.num_updates={settings.updates[task]}",
             f"preset.eval_every={settings.every(task)}",
-            f"preset.eval_episodes={settings.eval_episodes}",
+            f"preset.eval_episodes={settings.episodes(task)}",
             f"eval.max_steps={settings.eval_max_steps[task]}",
             f"eval.videos={settings.eval_videos}",
             *settings.pinned,

@@ -129,7 +129,7 @@ def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
         for other in ("dp3", "dp"):
             if not by_method.get(other):
                 continue
-            judged = gap(by_method["dp4"], by_method[other], settings.eval_episodes)
+            judged = gap(by_method["dp4"], by_method[other], settings.episodes(task))
             parts.append(f"{judged.points:+.1f} points vs {other} ({judged.reason})")
             if other == "dp3":
                 wins += judged.points > 0
@@ -156,7 +156,7 @@ def ablation_verdict(settings: Settings, ablation: dict[str, list[Cell]]) -> lis
     for row, cells in ablation.items():
         values = top5_of_finished(cells)
         if row != "base" and values:
-            judged = gap(values, base, settings.eval_episodes)
+            judged = gap(values, base, settings.episodes(settings.ablation_task))
             lines.append(
                 f"- {row}: top-5 mean {judged.points:+.1f} points vs base ({judged.reason}); "
                 f"{seed_counts(values, base)}"
