@@ -92,7 +92,7 @@ def plot(runs: list[dict], path: Path) -> None:
     for ax, task in zip(axes[0], tasks, strict=True):
         for run in (r for r in runs if r["task"] == task):
             steps, rates = zip(*run["curve"], strict=True) if run["curve"] else ((), ())
-            ax.plot(steps, [100 * r for r in rates], marker="o", label=f"{run['method']}, {run['demos']} demos")
+            ax.plot(steps, [100 * r for r in rates], marker="o", label=f"{run['method']}, {run['demos']} demos, {run['updates']}-update run")
         ax.axhspan(100 * TARGET[0], 100 * TARGET[1], color="0.9", zorder=0)
         ax.set(title=task, xlabel="updates", ylim=(-3, 103))
         ax.legend(fontsize=7)
@@ -143,6 +143,9 @@ def report(root: Path, plot_path: Path) -> str:
             f"![validation curves]({plot_path.name})",
             "",
             "## The grid's budgets (benchmarks/success.py) against these curves",
+            "",
+            "The choice per task, and why Stack and PickPlaceCan get the largest budget that fits instead "
+            "of one in range, is written in `benchmarks/success.py`'s docstring.",
             "",
             markdown_table(["task", "demos", "updates", "DP3's validation success nearest that budget"], budget_rows),
             "",

@@ -1,9 +1,9 @@
 """Success rates of DP, DP3 and DP4 on four robosuite tasks, and DP4's component ablation; writes docs/results.md.
 
 Every cell is one run of the recipe, ``python recipes/dp4_robosuite.py task=... encoder=... seed=...``,
-as a subprocess with the same budget: ``preset=cpu``, the same ``NUM_DEMOS`` demos of the task (one
-demo folder per task, shared by every method and seed), ``UPDATES`` updates, and an evaluation of the
-EMA policy on ``EVAL_EPISODES`` held-out seeded episodes (the recipe's ``eval.seed``, disjoint from the
+as a subprocess with its task's budget, the same for every method and seed: ``preset=cpu``, the task's
+``NUM_DEMOS`` demos (one demo folder per task), ``UPDATES`` updates, and an evaluation of the EMA
+policy on ``EVAL_EPISODES`` held-out seeded episodes (the recipe's ``eval.seed``, disjoint from the
 demo seeds) every ``EVAL_EVERY`` updates. Per cell it reads the success rates the recipe logged
 (``<run_dir>/metrics/scalars/eval/success_rate.csv``) and reports the final evaluation and the paper's
 mean of the five best evaluations, as mean +- sample std over the seeds.
@@ -14,12 +14,18 @@ Nothing here is tuned on the evaluation seeds. This file is the grid and its rep
 the statistics and the verdict rule, and the report's tables and plot are in ``success_grid/``
 (``runner``, ``stats``, ``report``), shared with ``success_metaworld.py``.
 
-Budget, measured on the 2-core development machine with two cells at a time (``--workers 2``, one
-thread each): a Lift cell takes 3-12 min, a Door cell 6-12, a Stack cell 7-32 and a PickPlaceCan cell
-11-17 (the spread is mostly other work on the machine at the time). Evaluation is most of
-it for the harder tasks, as failing episodes run to ``EVAL_MAX_STEPS``. The whole grid (48 cells) is
-~6-8 h of cell time, ~3-4 h of wall time at two workers; the demo sets take ~7 min to collect. Raise
-``UPDATES`` for stronger policies at a proportional training cost.
+Budgets per task, chosen on validation episodes (``benchmarks/grid_budgets.py`` reports the DP3
+curves behind them in docs/results_budgets.md; never on the evaluation seeds) so that DP3 lands where
+a 10-point gap shows, about 30-80%: Lift with 10 demos at 600 updates (DP3 45% on validation), Door
+with 5 demos at 600 (80-85% from 250 updates on: Door cannot be brought lower by budget), Stack with
+40 demos at 3000 (5-10% from 1000 to 4000 updates: flat) and PickPlaceCan with 40 demos at 2000 (0%
+through 4000): Stack and Can cannot reach the range on this machine, so they get the largest budget the
+grid's ~12 h of cell time leaves. Lift and Door evaluate twice, on 40 episodes (a binomial error of
+up to 8 points, against 11 at 20), Stack twice and Can once (at the end) on 20: failing episodes run
+to ``EVAL_MAX_STEPS`` and are most of those cells. Estimated from the validation runs' update and
+evaluation times with two cells at a time (one thread each): a Lift cell ~8 min, Door ~12, Stack
+~15, Can ~16; the grid with its Lift ablation (57 cells) ~11.5 h of cell time, ~6 h of wall time at
+two workers, plus ~15 min to collect the demo sets.
 
     OMP_NUM_THREADS=1 python benchmarks/success.py            # the grid; writes docs/results.md + PNG
     python benchmarks/success.py --workers 2                  # two cells at a time (one core each)
@@ -44,17 +50,18 @@ from success_grid.stats import ablation_verdict, verdict
 TASKS = ("lift", "stack", "door", "can")
 METHODS = ("dp", "dp3", "dp4")
 SEEDS = (0, 1, 2)
-NUM_DEMOS = 20
-UPDATES = {"lift": 600, "stack": 600, "door": 600, "can": 600}
-EVAL_EVERY = 200
-EVAL_EPISODES = 20
+NUM_DEMOS = {"lift": 10, "stack": 40, "door": 5, "can": 40}
+UPDATES = {"lift": 600, "stack": 3000, "door": 600, "can": 2000}
+EVAL_EVERY = {"lift": 300, "stack": 1500, "door": 300, "can": 2000}
+EVAL_EPISODES = {"lift": 40, "stack": 20, "door": 40, "can": 20}
 # Evaluation episode caps: ~1.5x the scripted expert's longest demo (44, 105, 119, 187 steps); a policy
 # slower than that counts as failing. The task configs' caps (150, 300, 300, 500) would double the cost.
 EVAL_MAX_STEPS = {"lift": 80, "stack": 160, "door": 180, "can": 280}
 # Pinned here rather than read from the preset, so that a preset change cannot split a resumed grid
-# into two budgets. The deformation warm-up keeps the preset's share of a run (500 of 1200 updates).
+# into two budgets. The deformation warm-up is the preset's share (a quarter) of the shortest run, a
+# smaller share of the longer ones (the paper's 500 iterations are a small part of its training).
 # eval.workers=1: the grid runs its cells side by side, one core each.
-PINNED = ["optim.lr=1e-4", "preset.batch_size=16", "preset.world_model.warmup_steps=250", "eval.workers=1"]
+PINNED = ["optim.lr=1e-4", "preset.batch_size=16", "preset.world_model.warmup_steps=150", "eval.workers=1"]
 
 # The paper's component ablation (its Table 5) on one task: the DP4 encoder (points + voxels + state)
 # throughout, the world-model terms switched on one group at a time. "+dynamics" is the full DP4 cell
@@ -131,6 +138,8 @@ def write_report(
         f"by every method and seed), updates {settings.updates}, evaluation every {settings.eval_every} "
         f"updates on {settings.eval_episodes} held-out seeded episodes (capped at {settings.eval_max_steps} "
         f"steps), seeds {list(settings.seeds)}",
+        "- the budgets were chosen on validation episodes (seeds 200000+), from DP3's curves in "
+        "[results_budgets.md](results_budgets.md)",
         f"- DP4's world model: {report.world_model_settings(grid)}; these are the paper's lambdas and the preset's "
         "sizes, not tuned (nothing here is tuned on the evaluation seeds)",
         report.binomial_note(min(settings.episodes(task) for task in settings.tasks)) + ", so single-seed differences of that size are noise",
