@@ -29,6 +29,7 @@ nav:
   - Cluster: cluster.md
   - GPU check: device.md
   - Results: results.md
+  - Grid budgets: results_budgets.md
   - Results (MetaWorld): results_metaworld.md
 validation:
   nav:
