@@ -24,8 +24,9 @@ grid's ~12 h of cell time leaves. Lift and Door evaluate twice, on 40 episodes (
 up to 8 points, against 11 at 20), Stack twice and Can once (at the end) on 20: failing episodes run
 to ``EVAL_MAX_STEPS`` and are most of those cells. Estimated from the validation runs' update and
 evaluation times with two cells at a time (one thread each): a Lift cell ~8 min, Door ~12, Stack
-~15, Can ~16; the grid with its Lift ablation (57 cells) ~11.5 h of cell time, ~6 h of wall time at
-two workers, plus ~15 min to collect the demo sets.
+~15, Can ~16; the grid with its Lift ablation (48 cells) ~9-10 h of cell time, ~5 h of wall time at
+two workers, plus ~15 min to collect the demo sets. An ablation on a second task (the one where DP4
+gains most) fits in the ~12 h once the main cells show which.
 
     OMP_NUM_THREADS=1 python benchmarks/success.py            # the grid; writes docs/results.md + PNG
     python benchmarks/success.py --workers 2                  # two cells at a time (one core each)
