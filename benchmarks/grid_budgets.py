@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections import defaultdict
 from pathlib import Path
 
 from success import GRID
@@ -119,9 +118,6 @@ def report(root: Path, plot_path: Path) -> str:
         ]
         for run in runs
     ]
-    by_task = defaultdict(list)
-    for run in runs:
-        by_task[run["task"]].append(run)
     budget_rows = [
         [task, str(GRID.demos(task)), str(GRID.updates[task]), nearest(runs, task, GRID.demos(task), GRID.updates[task])]
         for task in GRID.tasks

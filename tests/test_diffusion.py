@@ -135,18 +135,18 @@ def test_sampling_keeps_each_convs_taps_only_while_the_weights_are_unchanged():
     convs = [m for m in unet.modules() if isinstance(m, _SameConv1d)]
     with torch.no_grad():
         first = unet.conditioned_on(cond)(sample, 5)
-        kept = [conv._kept[3] for conv in convs]
+        kept = [conv._kept[2] for conv in convs]
         again = unet.conditioned_on(cond)(sample, 5)  # a new loop, the same weights: no new copy
-        assert all(conv._kept[3] is copy for conv, copy in zip(convs, kept, strict=True))
+        assert all(conv._kept[2] is copy for conv, copy in zip(convs, kept, strict=True))
         for conv in convs:
             conv.weight.mul_(2.0)  # an in-place update, as an optimizer step or an EMA makes
         updated = unet.conditioned_on(cond)(sample, 5)
-        assert all(conv._kept[3] is not copy for conv, copy in zip(convs, kept, strict=True))
-        kept = [conv._kept[3] for conv in convs]
+        assert all(conv._kept[2] is not copy for conv, copy in zip(convs, kept, strict=True))
+        kept = [conv._kept[2] for conv in convs]
         for conv in convs:  # new storage (as a device or dtype move makes), its version back at 0
             conv.weight.data = conv.weight.data.clone() * 0.5
         restored = unet.conditioned_on(cond)(sample, 5)
-        assert all(conv._kept[3] is not copy for conv, copy in zip(convs, kept, strict=True))
+        assert all(conv._kept[2] is not copy for conv, copy in zip(convs, kept, strict=True))
     assert torch.equal(first, again)
     assert not torch.allclose(updated, first)
     torch.testing.assert_close(restored, first)

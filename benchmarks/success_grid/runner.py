@@ -84,15 +84,20 @@ class Settings:
 
     def demos(self, task: str) -> int:
         """The number of demos of ``task``."""
-        return self.num_demos[task] if isinstance(self.num_demos, dict) else self.num_demos
+        return _of_task(self.num_demos, task)
 
     def every(self, task: str) -> int:
         """The updates between evaluations of ``task``."""
-        return self.eval_every[task] if isinstance(self.eval_every, dict) else self.eval_every
+        return _of_task(self.eval_every, task)
 
     def episodes(self, task: str) -> int:
         """The episodes of one evaluation of ``task``."""
-        return self.eval_episodes[task] if isinstance(self.eval_episodes, dict) else self.eval_episodes
+        return _of_task(self.eval_episodes, task)
+
+
+def _of_task(value: int | dict[str, int], task: str) -> int:
+    """A setting given for every task (an int) or per task (a dict)."""
+    return value[task] if isinstance(value, dict) else value
 
 
 @dataclass

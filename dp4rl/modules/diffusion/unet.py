@@ -52,25 +52,21 @@ class _SameConv1d(nn.Module):
             torch.empty(kernel_size, out_channels, in_channels).uniform_(-bound, bound)
         )
         self.bias = nn.Parameter(torch.empty(out_channels).uniform_(-bound, bound))
-        self._kept: tuple[torch.Tensor, int, int, torch.Tensor] | None = None
+        self._kept: tuple[torch.Tensor, tuple[int, int, int], torch.Tensor] | None = None
 
     def _used_taps(self, reach: int) -> torch.Tensor:
-        weight, kept = self.weight, self._kept
-        grad = torch.is_grad_enabled()
+        weight = self.weight
+        half = weight.shape[0] // 2
+        if torch.is_grad_enabled():
+            return weight[half - reach : half + reach + 1].permute(1, 2, 0).contiguous()
         # The kept alias holds the weight's storage, so a replaced weight (a dtype or device move, a new
         # Parameter) cannot reuse its address; the version catches in-place updates (optimizer, EMA,
         # load_state_dict).
-        if grad or kept is None or (kept[0].data_ptr(), kept[1], kept[2]) != (
-            weight.data_ptr(),
-            weight._version,
-            reach,
-        ):
-            half = weight.shape[0] // 2
+        key = (weight.data_ptr(), weight._version, reach)
+        if self._kept is None or self._kept[1] != key:
             taps = weight[half - reach : half + reach + 1].permute(1, 2, 0).contiguous()
-            if grad:
-                return taps
-            kept = self._kept = (weight.detach(), weight._version, reach, taps)
-        return kept[3]
+            self._kept = (weight.detach(), key, taps)
+        return self._kept[2]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         reach = min(self.weight.shape[0] // 2, x.shape[-1] - 1)
