@@ -34,7 +34,7 @@ from common import load_average, print_table, time_interleaved
 from dp4rl.modules.gaussian import GaussianRasterizer, Gaussians
 from dp4rl.modules.gaussian.numba_compositing import composite, composite_forward
 from dp4rl.modules.gaussian.projection import project_gaussians
-from dp4rl.modules.gaussian.rasterizer import _footprints, _sorted_pairs
+from dp4rl.modules.gaussian.rasterizer import _footprints, _sigma_limit, _sorted_pairs
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
 from test_gaussian_rasterizer import render_dense_reference  # noqa: E402
@@ -84,7 +84,7 @@ def kernel_inputs(scene: Gaussians, size: int):
     opacities = flat.opacities[..., 0]
     quantities = [t.detach().clone().requires_grad_(True)
                   for t in (proj.means2d, proj.conics, opacities, proj.depths, flat.colors)]
-    return proj, quantities, _footprints(proj, opacities, size, size, 1 / 255)
+    return proj, quantities, _footprints(proj, _sigma_limit(opacities, 1 / 255), size, size)
 
 
 def render_fn(size: int, backend: str):

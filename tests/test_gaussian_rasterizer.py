@@ -9,9 +9,9 @@ import torch
 
 from dp4rl.geometry import invert_rigid, quat_to_rotmat
 from dp4rl.modules.gaussian import GaussianRasterizer, Gaussians
-from dp4rl.modules.gaussian.numba_compositing import composite, composite_forward
+from dp4rl.modules.gaussian.numba_compositing import composite, composite_forward, footprints
 from dp4rl.modules.gaussian.projection import project_gaussians
-from dp4rl.modules.gaussian.rasterizer import _composite_torch, _footprints, _sorted_pairs
+from dp4rl.modules.gaussian.rasterizer import _composite_torch, _footprints, _sigma_limit, _sorted_pairs
 
 BACKENDS = ["numba", "torch"]
 DEPTH_MODES = ["accumulated", "expected"]
@@ -346,7 +346,7 @@ def test_backends_draw_the_same_pairs_and_agree(dtype):
     world_to_cam = invert_rigid(CAMERA.to(dtype)).expand(2, 4, 4)
     proj = project_gaussians(scene.means, scene.quats, scene.scales, world_to_cam, k, width, height)
     opacities = scene.opacities[..., 0]
-    footprints = _footprints(proj, opacities, width, height, 1 / 255)
+    footprints = _footprints(proj, _sigma_limit(opacities, 1 / 255), width, height)
     quantities = [t.detach().clone().requires_grad_(True) for t in
                   (proj.means2d, proj.conics, opacities, proj.depths, scene.colors)]
     _, pairs = composite_forward(*quantities, *footprints, width, height, 0.99)
@@ -374,7 +374,7 @@ def test_pairs_exactly_on_the_footprint_boundary_are_drawn_alike(dtype):
     world_to_cam = invert_rigid(CAMERA.to(dtype))[None]
     proj = project_gaussians(scene.means, scene.quats, scene.scales, world_to_cam, k, width, height)
     opacities = scene.opacities[..., 0]
-    order, lo, extent, _ = _footprints(proj, opacities, width, height, 1 / 255)
+    order, lo, extent, _ = _footprints(proj, _sigma_limit(opacities, 1 / 255), width, height)
     du, dv = (extent // 3).to(dtype).unbind(-1)
     rel = proj.means2d - lo.to(dtype)
     du, dv = du - rel[..., 0], dv - rel[..., 1]
@@ -384,6 +384,30 @@ def test_pairs_exactly_on_the_footprint_boundary_are_drawn_alike(dtype):
     _, pairs = composite_forward(*quantities, order, lo, extent, limit, width, height, 0.99)
     assert pairs == len(_sorted_pairs(proj.means2d, proj.conics, order, lo, extent, limit, width, height)[0])
     assert pairs > 2000
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_footprints_equal_the_torch_rule(dtype):
+    """Boxes, order and limits identical, on a scene with faint, NaN, infinite, behind-camera, off-screen and
+    image-filling Gaussians, two images of different cameras."""
+    gen = torch.Generator().manual_seed(17)
+    scene = random_scene(3000, gen, dtype=dtype, batch=(2,))
+    scene.opacities[:, :300] = torch.empty(2, 300, 1, dtype=dtype).uniform_(0.0, 3 / 255, generator=gen)
+    scene.scales[:, 300:320] = 50.0
+    scene.means[:, 320:340] = torch.tensor([0.0, 0.0, 1e4], dtype=dtype)
+    scene.means[:, 340:345] = math.nan
+    scene.scales[:, 345:350] = math.inf
+    scene.means[1, 350:400, 0] = torch.linspace(-30, 30, 50, dtype=dtype)
+    height, width = 40, 52
+    k = intrinsics(height, width, dtype=dtype).expand(2, 3, 3)
+    cameras = torch.stack((CAMERA, look_at((0.0, -0.3, 0.2), (0.0, 0.0, 0.0)))).to(dtype)
+    proj = project_gaussians(scene.means, scene.quats, scene.scales, invert_rigid(cameras), k, width, height)
+    limit = _sigma_limit(scene.opacities[..., 0], 1 / 255)
+    compiled, reference = footprints(proj, limit, width, height), _footprints(proj, limit, width, height)
+    for name, ours, ref in zip(("order", "lo", "extent", "limit"), compiled, reference, strict=True):
+        assert ours.dtype == ref.dtype and torch.equal(ours, ref), name
+    drawn = reference.extent.prod(-1) > 0
+    assert 1000 < drawn.sum() < drawn.numel() - 300 and (reference.extent == torch.tensor([width, height])).any()
 
 
 def test_bad_camera_shapes_fail_loudly():

@@ -30,7 +30,7 @@ import numba
 import numpy as np
 import torch
 
-__all__ = ["composite", "composite_forward"]
+__all__ = ["composite", "composite_forward", "footprints"]
 
 # Reassociation vectorizes the per-Gaussian gradient sums and contraction fuses multiply-adds; LLVM keeps
 # the flags per instruction, so the strict footprint test in _sigma (a function of its own) is untouched.
@@ -184,14 +184,56 @@ def _backward_kernel(order, lo, extent, limit, means2d, conics, opacities, depth
                 d_opacity, d_z, d_c0, d_c1, d_c2)
 
 
+@numba.njit(cache=True, nogil=True)
+def _footprints_kernel(means2d, radii, visible, depths, limit, zero, one, two, three, width, height, order, lo,
+                       extent):
+    # The torch rule's operations, one by one in the input dtype (each correctly rounded: no log), and its
+    # NaN handling: a comparison with NaN is false, so a NaN box is not drawn.
+    batch, num = depths.shape
+    keys = np.empty(num, dtype=depths.dtype)
+    size, last = (width, height), (width - one, height - one)
+    for b in range(batch):
+        for g in range(num):
+            drawn = visible[b, g] and limit[b, g] >= zero
+            reach = np.sqrt(two * max(limit[b, g], zero))
+            for axis in range(2):
+                half = radii[b, g, axis] / three * reach
+                first = np.ceil(means2d[b, g, axis] - half)
+                first = zero if first < zero else first
+                first = size[axis] if first > size[axis] else first
+                end = np.floor(means2d[b, g, axis] + half)
+                end = last[axis] if end > last[axis] else end
+                box = end - first + one
+                drawn &= box > zero
+                lo[b, g, axis], extent[b, g, axis] = (int(first), int(box)) if box > zero else (0, 0)
+            if not drawn:
+                lo[b, g, 0] = lo[b, g, 1] = extent[b, g, 0] = extent[b, g, 1] = 0
+            keys[g] = depths[b, g] if drawn else np.inf
+        order[b] = np.argsort(keys, kind="mergesort")
+
+
+@numba.njit(cache=True, nogil=True)
+def _valid_order_and_boxes(order, lo, extent, width, height):
+    """``(order in [0, G), every box inside the image)``: one pass, no temporaries."""
+    batch, num = order.shape
+    ids_ok = boxes_ok = True
+    for b in range(batch):
+        for g in range(num):
+            ids_ok &= 0 <= order[b, g] < num
+            boxes_ok &= (0 <= lo[b, g, 0] and 0 <= lo[b, g, 1] and 0 <= extent[b, g, 0] and 0 <= extent[b, g, 1]
+                         and lo[b, g, 0] + extent[b, g, 0] <= width and lo[b, g, 1] + extent[b, g, 1] <= height)
+    return ids_ok, boxes_ok
+
+
 def _check(order, lo, extent, colors, width, height) -> None:
+    """Raises on what the kernels cannot take; ``order``, ``lo``, ``extent`` as :func:`_arguments` gives them."""
     if colors.shape[-1] != 3:
         raise ValueError(f"composite: colors must be RGB [B, G, 3], got {list(colors.shape)}")
     # The kernels index without bounds checks: a box outside the image would write outside the sums.
-    size = torch.tensor([width, height])
-    if bool(((lo < 0) | (extent < 0) | (lo + extent > size)).any()):
+    ids_ok, boxes_ok = _valid_order_and_boxes(order, lo, extent, width, height)
+    if not boxes_ok:
         raise ValueError(f"composite: every box must lie inside the {width}x{height} image")
-    if bool(((order < 0) | (order >= order.shape[-1])).any()):
+    if not ids_ok:
         raise ValueError("composite: order must hold Gaussian ids in [0, G)")
 
 
@@ -206,12 +248,30 @@ def _arguments(order, lo, extent, limit, means2d, conics, opacities, depths, col
 
 def _forward(order, lo, extent, limit, means2d, conics, opacities, depths, colors, width, height, alpha_max):
     """The forward kernel's per-pixel state ``[B, H * W, 8]`` (the 5 sums first) and its pair count."""
-    _check(order, lo, extent, colors, width, height)
     args = _arguments(order, lo, extent, limit, means2d, conics, opacities, depths, colors, width, height,
                       alpha_max)
+    _check(*args[:3], colors, width, height)
     state = np.empty((order.shape[0], height * width, 8))
     pairs = _forward_kernel(*args, state)
     return torch.from_numpy(state), int(pairs)
+
+
+def footprints(proj, limit: torch.Tensor, width: int, height: int) -> tuple[torch.Tensor, ...]:
+    """The rasterizer's footprints ``(order, lo, extent, limit)`` in one compiled pass: the torch rule's exact values.
+
+    ``proj`` is a flat batch ``[B, G]`` of
+    :class:`~dp4rl.modules.gaussian.projection.ProjectedGaussians` and ``limit [B, G]`` each
+    Gaussian's largest ``sigma``; the outputs are ``dp4rl.modules.gaussian.rasterizer._Footprints``'
+    fields. The torch rule is a dozen small tensor operations and a sort, whose per-call cost is most
+    of it at a few hundred Gaussians.
+    """
+    arrays = [t.detach().contiguous().numpy() for t in (proj.means2d, proj.radii, proj.visible, proj.depths, limit)]
+    dtype = arrays[0].dtype.type
+    shape = proj.depths.shape
+    order, lo, extent = np.empty(shape, np.int64), np.empty((*shape, 2), np.int64), np.empty((*shape, 2), np.int64)
+    _footprints_kernel(*arrays, dtype(0), dtype(1), dtype(2), dtype(3), dtype(width), dtype(height), order, lo,
+                       extent)
+    return torch.from_numpy(order), torch.from_numpy(lo), torch.from_numpy(extent), limit
 
 
 def composite_forward(

@@ -6,9 +6,10 @@ with ``G x H x W``:
 1. EWA-project every Gaussian: :func:`~dp4rl.modules.gaussian.projection.project_gaussians` (torch
    autograd), or for ``"numba"`` the same projection compiled forward and backward
    (:func:`~dp4rl.modules.gaussian.numba_projection.project`).
-2. Without gradient, per Gaussian (:func:`_footprints`): its pixel box, the largest
-   ``sigma = d^T conic d / 2`` it draws, and its depth rank. The numba and torch backends both read
-   these, so given the same projection they draw exactly the same pairs.
+2. Without gradient, per Gaussian: the largest ``sigma = d^T conic d / 2`` it draws
+   (:func:`_sigma_limit`), then its pixel box and depth rank (:func:`_footprints`, or for
+   ``"numba"`` the same rule compiled, ``numba_compositing.footprints``, which gives the same values
+   exactly), so given the same projection both backends draw the same pairs.
 3. Composite front to back into the per-pixel sums ``sum w_i c_i``, ``sum w_i z_i`` and ``sum w_i``:
 
    - ``"numba"`` (:mod:`~dp4rl.modules.gaussian.numba_compositing`): compiled forward and backward
@@ -215,13 +216,13 @@ class GaussianRasterizer(nn.Module):
         )
         dtype = proj.means2d.dtype
         opacities, colors = gaussians.opacities[..., 0].to(dtype), gaussians.colors.to(dtype)
-        footprints = _footprints(proj, opacities.detach(), self.width, self.height, self.alpha_min)
         if backend == "numba":
-            from dp4rl.modules.gaussian.numba_compositing import composite
+            from dp4rl.modules.gaussian.numba_compositing import composite, footprints
         else:
-            composite = _composite_torch
+            composite, footprints = _composite_torch, _footprints
+        boxes = footprints(proj, _sigma_limit(opacities, self.alpha_min), self.width, self.height)
         sums = composite(
-            proj.means2d, proj.conics, opacities, proj.depths, colors, *footprints, self.width, self.height,
+            proj.means2d, proj.conics, opacities, proj.depths, colors, *boxes, self.width, self.height,
             self.alpha_max
         )
         channels = colors.shape[-1]
@@ -275,27 +276,33 @@ class _Footprints(NamedTuple):
     limit: torch.Tensor  # [B, G] a pair draws where sigma = d^T conic d / 2 <= limit
 
 
-@torch.no_grad()
-def _footprints(
-    proj: ProjectedGaussians, opacities: torch.Tensor, width: int, height: int, alpha_min: float
-) -> _Footprints:
-    """Each Gaussian's box, sigma limit and depth rank.
+def _sigma_limit(opacities: torch.Tensor, alpha_min: float) -> torch.Tensor:
+    """``[B, G]``: the largest ``sigma`` a Gaussian draws, ``log(o / alpha_min)`` capped at 3 sigma.
 
     A Gaussian of opacity ``o`` only reaches ``alpha_min`` where ``sigma <= log(o / alpha_min)``, so
     its limit and box shrink below 3 sigma when it is faint; pairs are then tested exactly against
-    that limit.
+    that limit. Computed in torch for both backends: the compiled footprints read it, so a ``log``
+    rounded differently cannot give them another box.
     """
-    sigma_max = torch.log(opacities.clamp_min(1e-30) / alpha_min).clamp(max=_FOOTPRINT_SIGMA)
-    half = proj.radii / 3.0 * torch.sqrt(2.0 * sigma_max.clamp_min(0))[..., None]
+    return torch.log(opacities.detach().clamp_min(1e-30) / alpha_min).clamp(max=_FOOTPRINT_SIGMA)
+
+
+@torch.no_grad()
+def _footprints(proj: ProjectedGaussians, limit: torch.Tensor, width: int, height: int) -> _Footprints:
+    """Each Gaussian's box and depth rank, drawing where ``sigma <= limit`` (:func:`_sigma_limit`).
+
+    ``numba_compositing.footprints`` computes the same values in one compiled pass.
+    """
+    half = proj.radii / 3.0 * torch.sqrt(2.0 * limit.clamp_min(0))[..., None]
     # Clamp in float before the integer cast, so off-screen or huge Gaussians cannot overflow.
     size = proj.means2d.new_tensor([width, height])
     lo = torch.ceil(proj.means2d - half).clamp_min(0).minimum(size)
     box = torch.floor(proj.means2d + half).minimum(size - 1) - lo + 1
     # NaN > 0 is false: a Gaussian with NaN parameters draws nothing rather than an undefined integer range.
-    drawn = proj.visible & (sigma_max >= 0) & (box > 0).all(-1)
+    drawn = proj.visible & (limit >= 0) & (box > 0).all(-1)
     order = torch.argsort(torch.where(drawn, proj.depths, math.inf), dim=-1, stable=True)
     lo, extent = (torch.where(drawn[..., None], t, 0).long() for t in (lo, box))
-    return _Footprints(order, lo, extent, sigma_max)
+    return _Footprints(order, lo, extent, limit)
 
 
 def _composite_torch(
