@@ -533,22 +533,31 @@ def test_voxel_encoder_convolves_the_shared_index_channels_once(bf16):
     assert all(torch.equal(a, b) for a, b in zip(grads, reference_grads, strict=True))
 
 
-def test_voxel_encoder_at_batch_one_in_inference_matches_the_training_path():
+# Switching oneDNN off warns that its TF32 mode has no Intel GPU to run on.
+@pytest.mark.filterwarnings("ignore:TF32 acceleration")
+def test_voxel_encoder_at_batch_one_takes_onednn_and_matches_pytorchs_own_path():
     from dp4rl.modules.encoders.voxel import _Conv3d
 
     torch.manual_seed(0)
     encoder = GlobalVoxelEncoder(voxel_resolution=V, voxel_pose=True, state_dim=STATE_DIM).eval()
     td = TensorDict({VOXEL_GRID: torch.rand(1, 10, V, V, V), AGENT_POS: torch.randn(1, STATE_DIM)}, batch_size=[1])
-    with torch.no_grad():  # batch 1 without autograd: oneDNN's kernel
+    with torch.no_grad():
         fast = encoder(td.clone())[FEATURE_VOLUME]
-    reference = encoder(td.clone())[FEATURE_VOLUME]  # autograd on: PyTorch's own choice
-    assert reference.requires_grad and (fast - reference).abs().max() < 1e-5
+        with torch.backends.mkldnn.flags(enabled=False):  # PyTorch's own kernels, im2col at batch 1
+            reference = encoder(td.clone())[FEATURE_VOLUME]
+    assert (fast - reference).abs().max() < 1e-5
     conv = _Conv3d(10, 8, 3, stride=2, padding=1)
-    x = torch.randn(1, 10, V, V, V).contiguous(memory_format=torch.channels_last_3d)
-    with torch.inference_mode(), torch.profiler.profile() as profile:
-        out = conv(x)
-    torch.testing.assert_close(out, nn.functional.conv3d(x, conv.weight, conv.bias, 2, 1), atol=1e-5, rtol=0)
-    assert "aten::mkldnn_convolution" in {event.key for event in profile.key_averages()}
+    x = torch.randn(1, 10, V, V, V).contiguous(memory_format=torch.channels_last_3d).requires_grad_(True)
+    for grad_mode in (False, True):  # inference (a control step) and training (the shared channels' grid)
+        with torch.set_grad_enabled(grad_mode), torch.profiler.profile() as profile:
+            out = conv(x)
+        torch.testing.assert_close(out, nn.functional.conv3d(x, conv.weight, conv.bias, 2, 1), atol=1e-5, rtol=0)
+        assert "aten::mkldnn_convolution" in {event.key for event in profile.key_averages()}
+    grads = torch.autograd.grad(out.square().sum(), (x, conv.weight, conv.bias))
+    expected = torch.autograd.grad(nn.functional.conv3d(x, conv.weight, conv.bias, 2, 1).square().sum(),
+                                   (x, conv.weight, conv.bias))
+    for grad, reference_grad in zip(grads, expected, strict=True):
+        torch.testing.assert_close(grad, reference_grad, atol=1e-4, rtol=1e-4)
 
 
 def test_voxel_encoder_in_bfloat16_autocast_stays_close_to_float32():

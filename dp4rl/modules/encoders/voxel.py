@@ -6,7 +6,6 @@ import functools
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
@@ -33,22 +32,23 @@ def _same_in_every_grid(channels: torch.Tensor) -> bool:
 
 
 class _Conv3d(nn.Conv3d):
-    """``nn.Conv3d`` that takes oneDNN's kernel at batch 1 in inference on CPU.
+    """``nn.Conv3d`` that takes oneDNN's kernel at batch 1 on CPU.
 
     PyTorch's CPU heuristic sends a batch of one to its im2col path (``slow_conv3d``), which for the
     first 3x3x3 layer at ``V = 16`` is ~5x slower than oneDNN's (1.3 vs 0.25 ms, one thread): a
-    control step encodes one frame. Same parameters and state dict as ``nn.Conv3d``.
+    control step encodes one frame, and the first layer's shared channels are one grid in training
+    (forward+backward 0.85 vs 1.27 ms). Same parameters and state dict as ``nn.Conv3d``.
     """
 
     def _conv_forward(self, input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         if (
             input.shape[0] == 1
-            and not torch.is_grad_enabled()
             and input.device.type == "cpu"
             and input.dtype == torch.float32
             and weight.dtype == torch.float32
             and self.padding_mode == "zeros"
             and torch.backends.mkldnn.is_available()
+            and torch.backends.mkldnn.enabled
         ):
             return torch.mkldnn_convolution(input, weight, bias, self.padding, self.stride, self.dilation, self.groups)
         return super()._conv_forward(input, weight, bias)
@@ -224,7 +224,7 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         self.stem = conv(voxel_channels, c0, 1)
         self._shared = VOXEL_INDEX_CHANNELS if voxel_channels == VOXEL_CHANNELS else None
         index_channels = range(VOXEL_CHANNELS)[VOXEL_INDEX_CHANNELS]
-        self._varying = [c for c in range(voxel_channels) if c not in index_channels]
+        self._varying = torch.tensor([c for c in range(voxel_channels) if c not in index_channels])
         self.down = nn.ModuleList(
             nn.Sequential(conv(c_in, c_out, 2), conv(c_out, c_out, 1))
             for c_in, c_out in ((c0, c1), (c1, c2), (c2, c3))
@@ -287,13 +287,11 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         if shared is None or grid.shape[0] < 2 or not _same_in_every_grid(grid[:, shared]):
             return self.stem(grid.contiguous(memory_format=layout))
         conv = self.stem[0]
-        # Gathered along the last dim of the channels-last view: one copy, already in that layout.
-        own = grid.permute(0, 2, 3, 4, 1)[..., varying].permute(0, 4, 1, 2, 3)
-        if layout == torch.contiguous_format:
-            own = own.contiguous()
+        varying = varying.to(grid.device)
+        own = grid.index_select(1, varying).contiguous(memory_format=layout)
         common = grid[:1, shared].contiguous(memory_format=layout)
-        x = F.conv3d(own, conv.weight[:, varying], None, conv.stride, conv.padding) + F.conv3d(
-            common, conv.weight[:, shared], None, conv.stride, conv.padding
+        x = conv._conv_forward(own, conv.weight[:, varying], None) + conv._conv_forward(
+            common, conv.weight[:, shared], None
         )
         return self.stem[1:](x)
 
