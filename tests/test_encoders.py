@@ -549,10 +549,13 @@ def test_voxel_encoder_at_batch_one_takes_onednn_and_matches_pytorchs_own_path()
     conv = _Conv3d(10, 8, 3, stride=2, padding=1)
     x = torch.randn(1, 10, V, V, V).contiguous(memory_format=torch.channels_last_3d).requires_grad_(True)
     for grad_mode in (False, True):  # inference (a control step) and training (the shared channels' grid)
-        with torch.set_grad_enabled(grad_mode), torch.profiler.profile() as profile:
+        with torch.set_grad_enabled(grad_mode), torch.profiler.profile(record_shapes=True) as profile:
             out = conv(x)
         torch.testing.assert_close(out, nn.functional.conv3d(x, conv.weight, conv.bias, 2, 1), atol=1e-5, rtol=0)
-        assert "aten::mkldnn_convolution" in {event.key for event in profile.key_averages()}
+        events = profile.key_averages(group_by_input_shape=True)
+        assert "aten::mkldnn_convolution" in {event.key for event in events}
+        # The weight is kept in the input's channels-last layout: oneDNN reads it without a copy per call.
+        assert not [e for e in events if e.key == "aten::copy_" and list(conv.weight.shape) in e.input_shapes]
     grads = torch.autograd.grad(out.square().sum(), (x, conv.weight, conv.bias))
     expected = torch.autograd.grad(nn.functional.conv3d(x, conv.weight, conv.bias, 2, 1).square().sum(),
                                    (x, conv.weight, conv.bias))

@@ -37,8 +37,14 @@ class _Conv3d(nn.Conv3d):
     PyTorch's CPU heuristic sends a batch of one to its im2col path (``slow_conv3d``), which for the
     first 3x3x3 layer at ``V = 16`` is ~5x slower than oneDNN's (1.3 vs 0.25 ms, one thread): a
     control step encodes one frame, and the first layer's shared channels are one grid in training
-    (forward+backward 0.85 vs 1.27 ms). Same parameters and state dict as ``nn.Conv3d``.
+    (forward+backward 0.85 vs 1.27 ms). The weight is kept channels-last, the layout oneDNN reads with
+    channels-last input, instead of being copied into it on every call (the whole UNet at batch 1:
+    2.40 -> 2.14 ms). Same parameters and state dict values as ``nn.Conv3d``.
     """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.to(memory_format=torch.channels_last_3d)
 
     def _conv_forward(self, input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         if (
