@@ -236,7 +236,7 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
             for c_in, c_out in ((c0, c1), (c1, c2), (c2, c3))
         )
         self.up = nn.ModuleList(up(c_in, c_out) for c_in, c_out in ((c3, c2), (c2, c1), (c1, c0)))
-        self.head = nn.Conv3d(c0, volume_channels, 1)
+        self.head = _Conv3d(c0, volume_channels, 1)
         self.pose_projection = nn.Linear(state_dim, c3) if voxel_pose else None
         self.global_projection = (
             nn.Sequential(nn.Linear(volume_channels, global_feature_dim), nn.LayerNorm(global_feature_dim))
