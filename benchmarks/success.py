@@ -64,10 +64,11 @@ EVAL_MAX_STEPS = {"lift": 80, "stack": 160, "door": 180, "can": 280}
 # eval.workers=1: the grid runs its cells side by side, one core each.
 PINNED = ["optim.lr=1e-4", "preset.batch_size=16", "preset.world_model.warmup_steps=150", "eval.workers=1"]
 
-# The paper's component ablation (its Table 5) on one task: the DP4 encoder (points + voxels + state)
-# throughout, the world-model terms switched on one group at a time. "+dynamics" is the full DP4 cell
-# (no overrides: the grid's own DP4 cells of the task).
-ABLATION_TASK = "lift"
+# The paper's component ablation (its Table 5): the DP4 encoder (points + voxels + state) throughout, the
+# world-model terms switched on one group at a time. "+dynamics" is the full DP4 cell (no overrides: the
+# grid's own DP4 cells of the task). A second task (where DP4 gains most) is one more entry here once the
+# main cells have said which; its cells are then added to the grid without touching the finished ones.
+ABLATION_TASKS = ("lift",)
 NO_DYNAMICS = ["encoder.use_dynamics=false", "encoder.lambda_4d=0"]
 ABLATION = {
     "base": ["encoder.world_model=false", "encoder.lambda_3d=0", "encoder.lambda_4d=0"],
@@ -88,7 +89,7 @@ GRID = Settings(
     eval_max_steps=EVAL_MAX_STEPS,
     pinned=tuple(PINNED),
     ablation=ABLATION,
-    ablation_task=ABLATION_TASK,
+    ablation_tasks=ABLATION_TASKS,
 )
 # --smoke: the pipeline end to end with the `tiny` preset (recipes/config/preset/tiny.yaml).
 SMOKE = Settings(
@@ -103,22 +104,22 @@ SMOKE = Settings(
     extra=("task.max_steps=40", "logger.log_every=1"),
     preset="tiny",
     ablation={row: ABLATION[row] for row in ("base", "+dynamics")},
-    ablation_task=ABLATION_TASK,
+    ablation_tasks=("lift",),
 )
 
 
 def write_report(
     settings: Settings,
     grid: list[Cell],
-    ablation: dict[str, list[Cell]],
+    ablations: runner.Ablations,
     out: Path,
     plot: Path,
     smoke: bool,
     wall: float,
     workers: int,
 ) -> None:
-    """docs/results.md: the budget, a success table per task, the plot, the verdict, the ablation."""
-    cells = runner.all_cells(grid, ablation)
+    """docs/results.md: the budget, a success table per task, the plot, the verdict, the ablations."""
+    cells = runner.all_cells(grid, ablations)
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     title = (
         "Smoke run of benchmarks/success.py (tiny sizes: not results)"
@@ -163,32 +164,34 @@ def write_report(
         "## DP4 against DP3 and DP",
         "",
         *verdict(settings, grid),
-        "",
-        f"## Component ablation ({settings.ablation_task}, DP4 encoder)",
-        "",
-        "`base` has no world model (lambdas 0); `+RGB`, `+depth`, `+RGB+depth` add `loss_3d` with those "
-        "image terms and no dynamics; `+dynamics` is full DP4 (`loss_3d` with RGB and depth, and `loss_4d`).",
-        "",
-        report.markdown_table(
-            ["row", *report.SUCCESS_HEADERS], [report.summary_row(row, c) for row, c in ablation.items()]
-        ),
-        "",
-        *ablation_verdict(settings, ablation),
-        "",
     ]
-    out.write_text("\n".join(lines))
+    for task, ablation in ablations.items():
+        lines += [
+            "",
+            f"## Component ablation ({task}, DP4 encoder)",
+            "",
+            "`base` has no world model (lambdas 0); `+RGB`, `+depth`, `+RGB+depth` add `loss_3d` with those "
+            "image terms and no dynamics; `+dynamics` is full DP4 (`loss_3d` with RGB and depth, and `loss_4d`).",
+            "",
+            report.markdown_table(
+                ["row", *report.SUCCESS_HEADERS], [report.summary_row(row, c) for row, c in ablation.items()]
+            ),
+            "",
+            *ablation_verdict(settings, task, ablation),
+        ]
+    out.write_text("\n".join([*lines, ""]))
 
 
 def main() -> None:
     args = runner.grid_arguments(__doc__.splitlines()[0], "runs/success", "docs/results.md").parse_args()
     settings = SMOKE if args.smoke else GRID
     root, out, plot = runner.report_paths(args, "runs/success", "docs/results.md")
-    grid, ablation = runner.make_cells(settings, root)
+    grid, ablations = runner.make_cells(settings, root)
     started = time.perf_counter()
-    failed = runner.run_cells(runner.all_cells(grid, ablation), root, args, tag="success")
+    failed = runner.run_cells(runner.all_cells(grid, ablations), root, args, tag="success")
     report.plot_curves(settings, grid, plot)
     workers = 0 if args.report_only else args.workers
-    write_report(settings, grid, ablation, out, plot, args.smoke, time.perf_counter() - started, workers)
+    write_report(settings, grid, ablations, out, plot, args.smoke, time.perf_counter() - started, workers)
     runner.conclude(out, plot, failed, tag="success")
 
 

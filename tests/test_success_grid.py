@@ -27,8 +27,8 @@ def success(monkeypatch):
 
 
 def test_cells_run_pattern_by_pattern_then_seed_by_seed(success, tmp_path):
-    grid, ablation = success.runner.make_cells(success.GRID, tmp_path)
-    cells = success.runner.all_cells(grid, ablation)
+    grid, ablations = success.runner.make_cells(success.GRID, tmp_path)
+    cells = success.runner.all_cells(grid, ablations)
     names = lambda chosen: [str(c.run_dir.relative_to(tmp_path)) for c in chosen]  # noqa: E731
 
     everything = names(success.runner.select_cells(cells, ["*"], tmp_path))
@@ -37,7 +37,7 @@ def test_cells_run_pattern_by_pattern_then_seed_by_seed(success, tmp_path):
     assert seeds == sorted(seeds)  # whole seeds first
     assert everything[:3] == ["lift-dp-seed0", "lift-dp3-seed0", "lift-dp4-seed0"]
     # +dynamics is the full DP4 cell: the grid's own, not run twice
-    assert ablation["+dynamics"] == [c for c in grid if (c.task, c.method) == ("lift", "dp4")]
+    assert ablations["lift"]["+dynamics"] == [c for c in grid if (c.task, c.method) == ("lift", "dp4")]
 
     patterns = ["door-*seed1", "ablation/*-base-*", "door-dp-*"]
     chosen = names(success.runner.select_cells(cells, patterns, tmp_path))
@@ -46,6 +46,24 @@ def test_cells_run_pattern_by_pattern_then_seed_by_seed(success, tmp_path):
         "ablation/lift-base-seed0", "ablation/lift-base-seed1", "ablation/lift-base-seed2",
         "door-dp-seed0", "door-dp-seed2",
     ]  # fmt: skip
+
+
+def test_a_second_ablation_task_adds_its_rows_and_leaves_the_grid_as_it_was(success, tmp_path):
+    import dataclasses
+
+    grid, ablations = success.runner.make_cells(success.GRID, tmp_path)
+    wider = dataclasses.replace(success.GRID, ablation_tasks=("lift", "door"))
+    grid2, ablations2 = success.runner.make_cells(wider, tmp_path)
+    old = {c.run_dir: c.overrides for c in success.runner.all_cells(grid, ablations)}
+    new = {c.run_dir: c.overrides for c in success.runner.all_cells(grid2, ablations2)}
+    added = sorted(str(path.relative_to(tmp_path)) for path in new.keys() - old.keys())
+    assert all(new[path] == overrides for path, overrides in old.items())  # finished cells stay finished
+    assert added == sorted(f"ablation/door-{row}-seed{seed}" for row in ("base", "rgb", "depth", "rgb-depth")
+                           for seed in (0, 1, 2))  # fmt: skip
+    assert ablations2["door"]["+dynamics"] == [c for c in grid2 if (c.task, c.method) == ("door", "dp4")]
+    assert "preset.num_updates=600" in new[tmp_path / "ablation/door-base-seed0"]  # the task's own budget
+    with pytest.raises(ValueError, match="go together"):
+        dataclasses.replace(success.GRID, ablation_tasks=())
 
 
 def test_smoke_grid_runs_every_method_and_writes_the_report(tmp_path):

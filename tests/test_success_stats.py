@@ -34,7 +34,7 @@ def settings(grid):
 
     return Settings(
         TASKS, ("dp", "dp3", "dp4"), (0, 1, 2), num_demos=2, updates=dict.fromkeys(TASKS, 600), eval_every=200,
-        eval_episodes=20, eval_max_steps=dict.fromkeys(TASKS, 80), ablation=ABLATION, ablation_task="lift",
+        eval_episodes=20, eval_max_steps=dict.fromkeys(TASKS, 80), ablation=ABLATION, ablation_tasks=("lift",),
     )  # fmt: skip
 
 
@@ -124,12 +124,13 @@ def test_ablation_rows_are_judged_against_base(grid, settings, tmp_path):
     from success_grid.runner import make_cells
     from success_grid.stats import ablation_verdict
 
-    cells, ablation = make_cells(settings, tmp_path)
-    assert ablation_verdict(settings, ablation) == ["- base has no finished seed yet"]
+    cells, ablations = make_cells(settings, tmp_path)
+    ablation = ablations["lift"]
+    assert ablation_verdict(settings, "lift", ablation) == ["- base has no finished seed yet"]
     finish(ablation["base"], "lift", "dp4", [0.4, 0.45])
     finish(ablation["+RGB"], "lift", "dp4", [0.45])
     finish(cells, "lift", "dp4", [0.9, 0.85, 0.9])  # +dynamics is the grid's own DP4 cells
-    assert ablation_verdict(settings, ablation) == [
+    assert ablation_verdict(settings, "lift", ablation) == [
         "- +RGB: top-5 mean +2.5 points vs base (one seed: no spread to judge by); 1 and 2 seeds",
         "- +dynamics: top-5 mean +45.8 points vs base (clear: seeds' spread 6.4, 2 x binomial error 17.7); "
         "3 and 2 seeds",

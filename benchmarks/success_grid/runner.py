@@ -45,9 +45,10 @@ class Settings:
         extra (tuple of str, optional): further overrides of every cell (sizes of the smoke run).
         preset (str, optional): the recipe's preset. Defaults to ``"cpu"``.
         ablation (mapping of str to sequence of str, optional): row name -> its overrides, each row run
-            with ``ABLATION_METHOD`` on ``ablation_task`` for every seed; a row without overrides is
-            the grid's own cells of that task and method when the grid has them. Defaults to none.
-        ablation_task (str, optional): the task of the ablation. Defaults to ``None`` (no ablation).
+            with ``ABLATION_METHOD`` on every one of ``ablation_tasks`` for every seed; a row without
+            overrides is the grid's own cells of that task and method when the grid has them. Defaults
+            to none.
+        ablation_tasks (tuple of str, optional): the tasks of the ablation. Defaults to none.
         eval_videos (int, optional): episodes recorded per evaluation. Defaults to 1.
 
     Examples:
@@ -69,13 +70,16 @@ class Settings:
     extra: tuple[str, ...] = ()
     preset: str = "cpu"
     ablation: Mapping[str, Sequence[str]] = field(default_factory=dict)
-    ablation_task: str | None = None
+    ablation_tasks: tuple[str, ...] = ()
     eval_videos: int = 1
 
     def __post_init__(self) -> None:
-        if self.ablation and self.ablation_task is None:
-            raise ValueError(f"Settings: ablation rows {list(self.ablation)} need an ablation_task")
-        tasks = [*self.tasks, *([self.ablation_task] if self.ablation else [])]
+        if bool(self.ablation) != bool(self.ablation_tasks):
+            raise ValueError(
+                f"Settings: ablation rows {list(self.ablation)} and ablation_tasks {list(self.ablation_tasks)} "
+                "go together"
+            )
+        tasks = [*self.tasks, *self.ablation_tasks]
         for name in ("updates", "eval_max_steps", "num_demos", "eval_every", "eval_episodes"):
             value = getattr(self, name)
             missing = [task for task in tasks if isinstance(value, dict) and task not in value]
@@ -139,20 +143,26 @@ class Cell:
             return {int(step): float(rate) for step, rate in csv.reader(handle)}
 
 
-def make_cells(settings: Settings, root: Path) -> tuple[list[Cell], dict[str, list[Cell]]]:
-    """The grid's cells under ``root`` and, per ablation row, its cells (one per seed).
+Ablations = dict[str, dict[str, list[Cell]]]
+
+
+def make_cells(settings: Settings, root: Path) -> tuple[list[Cell], Ablations]:
+    """The grid's cells under ``root`` and, per ablation task and row, that row's cells (one per seed).
 
     Grid cells are ``<task>-<method>-seed<seed>``, ablation cells ``ablation/<task>-<row>-seed<seed>``.
 
     Examples:
-        >>> settings = Settings(("lift",), ("dp3", "dp4"), (0, 1), num_demos=2, updates={"lift": 4},
-        ...                     eval_every=2, eval_episodes=1, eval_max_steps={"lift": 12},
-        ...                     ablation={"base": ["encoder.world_model=false"], "full": []}, ablation_task="lift")
-        >>> grid, ablation = make_cells(settings, Path("runs"))
+        >>> settings = Settings(("lift",), ("dp3", "dp4"), (0, 1), num_demos=2, updates={"lift": 4, "door": 6},
+        ...                     eval_every=2, eval_episodes=1, eval_max_steps={"lift": 12, "door": 12},
+        ...                     ablation={"base": ["encoder.world_model=false"], "full": []},
+        ...                     ablation_tasks=("lift", "door"))
+        >>> grid, ablations = make_cells(settings, Path("runs"))
         >>> [cell.run_dir.name for cell in grid]
         ['lift-dp3-seed0', 'lift-dp3-seed1', 'lift-dp4-seed0', 'lift-dp4-seed1']
-        >>> [str(cell.run_dir) for cell in ablation["base"]], ablation["full"] == grid[2:]
+        >>> [str(cell.run_dir) for cell in ablations["lift"]["base"]], ablations["lift"]["full"] == grid[2:]
         (['runs/ablation/lift-base-seed0', 'runs/ablation/lift-base-seed1'], True)
+        >>> [str(cell.run_dir) for cell in ablations["door"]["full"]]  # not in the grid: run as a row of its own
+        ['runs/ablation/door-full-seed0', 'runs/ablation/door-full-seed1']
     """
 
     def cell(task: str, method: str, seed: int, name: str, row: Sequence[str]) -> Cell:
@@ -181,24 +191,25 @@ def make_cells(settings: Settings, root: Path) -> tuple[list[Cell], dict[str, li
         for method in settings.methods
         for seed in settings.seeds
     ]
-    task = settings.ablation_task
-    own = [c for c in grid if (c.task, c.method) == (task, ABLATION_METHOD)]
-    ablation = {}
-    for row, overrides in settings.ablation.items():
-        if not overrides and own:  # the unablated row is the grid's own cells: not run twice
-            ablation[row] = own
-            continue
-        slug = row.strip("+").replace("+", "-").lower()
-        ablation[row] = [
-            cell(task, ABLATION_METHOD, seed, f"ablation/{task}-{slug}-seed{seed}", overrides)
-            for seed in settings.seeds
-        ]
-    return grid, ablation
+    ablations = {}
+    for task in settings.ablation_tasks:
+        own = [c for c in grid if (c.task, c.method) == (task, ABLATION_METHOD)]
+        rows = ablations[task] = {}
+        for row, overrides in settings.ablation.items():
+            if not overrides and own:  # the unablated row is the grid's own cells: not run twice
+                rows[row] = own
+                continue
+            slug = row.strip("+").replace("+", "-").lower()
+            rows[row] = [
+                cell(task, ABLATION_METHOD, seed, f"ablation/{task}-{slug}-seed{seed}", overrides)
+                for seed in settings.seeds
+            ]
+    return grid, ablations
 
 
-def all_cells(grid: list[Cell], ablation: dict[str, list[Cell]]) -> list[Cell]:
-    """Every distinct cell: the grid's, then the ablation's own (a row without overrides reuses grid cells)."""
-    return grid + [c for row in ablation.values() for c in row if c not in grid]
+def all_cells(grid: list[Cell], ablations: Ablations) -> list[Cell]:
+    """Every distinct cell: the grid's, then the ablations' own (a row without overrides reuses grid cells)."""
+    return grid + [c for rows in ablations.values() for row in rows.values() for c in row if c not in grid]
 
 
 def select_cells(cells: list[Cell], patterns: list[str], root: Path) -> list[Cell]:

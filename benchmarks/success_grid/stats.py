@@ -147,8 +147,8 @@ def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
     return lines
 
 
-def ablation_verdict(settings: Settings, ablation: dict[str, list[Cell]]) -> list[str]:
-    """Each ablation row's top-5 mean against the ``base`` row's, judged by :func:`gap`."""
+def ablation_verdict(settings: Settings, task: str, ablation: dict[str, list[Cell]]) -> list[str]:
+    """Each row of ``task``'s ablation: its top-5 mean against the ``base`` row's, judged by :func:`gap`."""
     base = top5_of_finished(ablation["base"])
     if not base:
         return ["- base has no finished seed yet"]
@@ -156,7 +156,7 @@ def ablation_verdict(settings: Settings, ablation: dict[str, list[Cell]]) -> lis
     for row, cells in ablation.items():
         values = top5_of_finished(cells)
         if row != "base" and values:
-            judged = gap(values, base, settings.episodes(settings.ablation_task))
+            judged = gap(values, base, settings.episodes(task))
             lines.append(
                 f"- {row}: top-5 mean {judged.points:+.1f} points vs base ({judged.reason}); "
                 f"{seed_counts(values, base)}"
