@@ -576,6 +576,9 @@ def test_voxel_encoder_in_bfloat16_autocast_stays_close_to_float32():
     reference, approximate = exact(td.clone())[FEATURE_VOLUME], fast(td.clone())[FEATURE_VOLUME]
     assert approximate.dtype == torch.float32 and not torch.equal(approximate, reference)
     assert (approximate - reference).norm() / reference.norm() < 3e-2
+    # bfloat16 runs channels-first (oneDNN's faster layout for it): the channels-last weights of the float32
+    # UNet must not pull its convolutions back to channels-last.
+    assert approximate.is_contiguous()
 
 
 def test_voxel_encoder_on_the_last_frame_encodes_only_it_and_every_frame_reads_it():

@@ -47,6 +47,10 @@ class _Conv3d(nn.Conv3d):
         self.to(memory_format=torch.channels_last_3d)
 
     def _conv_forward(self, input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        if torch.is_autocast_enabled(input.device.type):
+            # The bfloat16 UNet runs channels-first, oneDNN's faster layout for it: a channels-last weight
+            # would pull every convolution back to channels-last.
+            weight = weight.clone(memory_format=torch.contiguous_format)
         if (
             input.shape[0] == 1
             and input.device.type == "cpu"
