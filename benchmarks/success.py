@@ -144,7 +144,7 @@ def write_report(
         "[results_budgets.md](results_budgets.md)",
         f"- DP4's world model: {report.world_model_settings(grid)}; these are the paper's lambdas and the preset's "
         "sizes, not tuned (nothing here is tuned on the evaluation seeds)",
-        report.binomial_note(min(settings.episodes(task) for task in settings.tasks)) + ", so single-seed differences of that size are noise",
+        report.binomial_note(settings) + ", so single-seed differences of that size are noise",
         "- final = the last evaluation; top-5 mean = the mean of the five best evaluations of a run (the "
         "paper's metric; of all of them when a run has fewer); mean +- sample std over the finished seeds",
         *report.overrides(settings),

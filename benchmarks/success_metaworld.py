@@ -234,7 +234,7 @@ def write_report(
         f"the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())}",
         f"- commit: {report.git_commit([out, plot])}",
         report.wall_time(grid, wall, workers),
-        report.binomial_note(min(settings.episodes(task) for task in settings.tasks)),
+        report.binomial_note(settings),
         *report.overrides(settings),
         *report.incomplete(grid, "the table holds the finished ones"),
     ]

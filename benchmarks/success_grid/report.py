@@ -71,12 +71,24 @@ def wall_time(cells: list[Cell], wall: float, workers: int) -> str:
     )
 
 
-def binomial_note(episodes: int) -> str:
-    """The report line on how coarse one evaluation of ``episodes`` episodes is."""
-    worst = 100 * binomial_error(0.5, episodes, 1)
-    return (
-        f"- one evaluation of {episodes} episodes has a binomial standard error of up to {worst:.0f} points"
-    )
+def binomial_note(settings: Settings) -> str:
+    """The report line on how coarse one evaluation is, for each evaluation size the grid's tasks use.
+
+    Examples:
+        >>> grid = Settings(("lift", "can"), ("dp3",), (0,), num_demos=2, updates={"lift": 4, "can": 4},
+        ...                 eval_every=2, eval_episodes={"lift": 40, "can": 20}, eval_max_steps={"lift": 9, "can": 9})
+        >>> binomial_note(grid)
+        '- one evaluation has a binomial standard error of up to 8 points at 40 episodes (lift), 11 at 20 episodes (can)'
+    """
+    by_size = {}
+    for task in settings.tasks:
+        by_size.setdefault(settings.episodes(task), []).append(task)
+    parts = [
+        f"{100 * binomial_error(0.5, episodes, 1):.0f}" + (" points" if i == 0 else "")
+        + f" at {episodes} episodes ({', '.join(tasks)})"
+        for i, (episodes, tasks) in enumerate(sorted(by_size.items(), reverse=True))
+    ]
+    return "- one evaluation has a binomial standard error of up to " + ", ".join(parts)
 
 
 def overrides(settings: Settings) -> list[str]:

@@ -1,9 +1,9 @@
 """Front-to-back alpha compositing of projected Gaussians on the CPU, forward and backward, compiled with numba.
 
 The ``"numba"`` backend of :class:`~dp4rl.modules.gaussian.GaussianRasterizer`: the rasterizer
-projects the Gaussians (torch autograd) and decides each one's pixel box, sigma limit and depth
-rank; :func:`composite` turns those into the per-pixel sums ``sum w_i c_i``, ``sum w_i z_i`` and
-``sum w_i`` in one ``torch.autograd.Function``.
+projects the Gaussians and computes each one's sigma limit; :func:`footprints` decides each one's
+pixel box and depth rank (the torch backend's rule, compiled), and :func:`composite` turns those into
+the per-pixel sums ``sum w_i c_i``, ``sum w_i z_i`` and ``sum w_i`` in one ``torch.autograd.Function``.
 
 The kernels are Gaussian-major. Each image keeps a per-pixel state (transmittance and running sums,
 float64 whatever the input dtype), and its Gaussians are visited once, front to back, each over the
