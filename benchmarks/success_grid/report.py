@@ -81,7 +81,7 @@ def binomial_note(settings: Settings) -> str:
         '- one evaluation has a binomial standard error of up to 8 points at 40 episodes (lift), 11 at 20 episodes (can)'
     """
     by_size = {}
-    for task in settings.tasks:
+    for task in dict.fromkeys([*settings.tasks, *settings.ablation_tasks]):
         by_size.setdefault(settings.episodes(task), []).append(task)
     parts = [
         f"{100 * binomial_error(0.5, episodes, 1):.0f}" + (" points" if i == 0 else "")
