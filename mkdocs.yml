@@ -30,6 +30,7 @@ nav:
   - GPU check: device.md
   - Results: results.md
   - Grid budgets: results_budgets.md
+  - Loss weights (validation): results_lambdas.md
   - Results (MetaWorld): results_metaworld.md
 validation:
   nav:
