@@ -14,7 +14,7 @@ this shows may be used to choose the weights. Each row is judged against ``base`
     python benchmarks/lambda_analysis.py --smoke                         # tiny end-to-end check
 
 Resumable like the grid: a finished run is not rerun, an interrupted one continues from its checkpoint.
-Each run is ~8 min at one thread with two side by side; seven rows of one seed ~30 min of wall time.
+Each run is ~6-8 min at one thread with two side by side; seven rows of one seed ~25 min of wall time.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from success_grid.runner import Settings
 from success_grid.stats import ablation_verdict
 
 TASK = "lift"
-SEEDS = (0,)
+SEEDS = (0, 1)
 VALIDATION = ("eval.seed=200000",)
 
 

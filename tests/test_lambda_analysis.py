@@ -32,13 +32,14 @@ def test_rows_are_the_papers_weights_on_validation_episodes_at_the_grids_budget(
     rows = ablations["lift"]
     weights = {}
     for row, cells in rows.items():
-        (cell,) = cells
-        assert "eval.seed=200000" in cell.overrides  # validation episodes, never the grid's evaluation seeds
-        assert f"preset.num_updates={success.UPDATES['lift']}" in cell.overrides
-        assert f"data.num_demos={success.NUM_DEMOS['lift']}" in cell.overrides
-        values = dict(o.split("=", 1) for o in cell.overrides if o.startswith("encoder."))
-        weights[row] = (float(values["encoder.lambda_3d"]), float(values["encoder.lambda_4d"]))
-        assert (values.get("encoder.world_model") == "false") == (row == "base")
+        assert [cell.seed for cell in cells] == list(lambdas.SEEDS)
+        for cell in cells:
+            assert "eval.seed=200000" in cell.overrides  # validation episodes, never the grid's evaluation seeds
+            assert f"preset.num_updates={success.UPDATES['lift']}" in cell.overrides
+            assert f"data.num_demos={success.NUM_DEMOS['lift']}" in cell.overrides
+            values = dict(o.split("=", 1) for o in cell.overrides if o.startswith("encoder."))
+            weights[row] = (float(values["encoder.lambda_3d"]), float(values["encoder.lambda_4d"]))
+            assert (values.get("encoder.world_model") == "false") == (row == "base")
     assert sorted(weights.values()) == sorted(
         [(0, 0), (0, 0.01), (0.01, 0.01), (0.1, 0.01), (1, 0.01), (0.1, 0), (0.1, 0.1)]
     )
