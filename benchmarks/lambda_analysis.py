@@ -118,9 +118,7 @@ def main() -> None:
     failed = runner.run_cells(runner.all_cells([], ablations), root, args, tag="lambdas")
     workers = 0 if args.report_only else args.workers
     write_report(settings, ablations[TASK], out, args.smoke, time.perf_counter() - started, workers)
-    print(out.read_text())
-    if failed:
-        raise SystemExit(f"[lambdas] {len(failed)} run(s) failed: {', '.join(failed)} (see their recipe.log)")
+    runner.conclude(out, None, failed, tag="lambdas")
 
 
 if __name__ == "__main__":

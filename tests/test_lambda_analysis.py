@@ -3,7 +3,6 @@ and its pipeline end to end (tiny sizes)."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import re
 import subprocess
@@ -17,12 +16,8 @@ BENCHMARKS = ROOT / "benchmarks"
 
 
 @pytest.fixture
-def lambdas(monkeypatch):
-    monkeypatch.syspath_prepend(str(BENCHMARKS))
-    spec = importlib.util.spec_from_file_location("lambda_analysis", BENCHMARKS / "lambda_analysis.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def lambdas(benchmark_script):
+    return benchmark_script("lambda_analysis")
 
 
 def test_rows_are_the_papers_weights_on_validation_episodes_at_the_grids_budget(lambdas, tmp_path):

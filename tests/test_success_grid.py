@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import re
 import subprocess
@@ -17,13 +16,9 @@ BENCHMARKS = ROOT / "benchmarks"
 
 
 @pytest.fixture
-def success(monkeypatch):
-    """``benchmarks/success.py`` as a module, its folder first on ``sys.path`` as when it runs."""
-    monkeypatch.syspath_prepend(str(BENCHMARKS))
-    spec = importlib.util.spec_from_file_location("success", BENCHMARKS / "success.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def success(benchmark_script):
+    """``benchmarks/success.py`` as a module."""
+    return benchmark_script("success")
 
 
 def test_cells_run_pattern_by_pattern_then_seed_by_seed(success, tmp_path):

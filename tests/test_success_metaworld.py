@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -17,14 +16,8 @@ SCRIPT = ROOT / "benchmarks" / "success_metaworld.py"
 
 
 @pytest.fixture
-def bench(monkeypatch):
-    # The script imports its siblings (success_grid, envs.py) as top-level modules, as when it is run.
-    monkeypatch.syspath_prepend(str(SCRIPT.parent))
-    spec = importlib.util.spec_from_file_location("success_metaworld", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "success_metaworld", module)  # dataclasses resolve annotations here
-    spec.loader.exec_module(module)
-    return module
+def bench(benchmark_script):
+    return benchmark_script("success_metaworld")
 
 
 def finish(cells, task, method, curve):

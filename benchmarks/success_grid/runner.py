@@ -337,9 +337,9 @@ def report_paths(args: argparse.Namespace, default_root: str, default_out: str) 
     return root, out, out.with_name(out.stem + "_success.png")
 
 
-def conclude(out: Path, plot: Path, failed: list[str], tag: str) -> None:
-    """Prints the report written to ``out``; exits with an error naming the ``failed`` cells, if any."""
+def conclude(out: Path, plot: Path | None, failed: list[str], tag: str) -> None:
+    """Prints the report written to ``out`` (and names its ``plot``, if any); exits naming the ``failed`` cells."""
     print(out.read_text())
-    print(f"[{tag}] wrote {out} and {plot}")
+    print(f"[{tag}] wrote {out}" + (f" and {plot}" if plot else ""))
     if failed:
         sys.exit(f"[{tag}] {len(failed)} cell(s) failed: {', '.join(failed)} (see their recipe.log)")
