@@ -25,8 +25,10 @@ up to 8 points, against 11 at 20), Stack twice and Can once (at the end) on 20: 
 to ``EVAL_MAX_STEPS`` and are most of those cells. Estimated from the validation runs' update and
 evaluation times with two cells at a time (one thread each): a Lift cell ~8 min, Door ~12, Stack
 ~15, Can ~16; the grid with its Lift ablation (48 cells) ~9-10 h of cell time, ~5 h of wall time at
-two workers, plus ~15 min to collect the demo sets. An ablation on a second task (the one where DP4
-gains most) fits in the ~12 h once the main cells show which.
+two workers, plus ~15 min to collect the demo sets. The ablation runs on Lift and on Door, the task
+where DP4 gained most over DP3 once Lift's and Door's main cells were in (top-5: -1.7 points on Lift,
++2.5 on Door; Stack and Can were still running, and at 5-20% their gaps are noise): 12 more cells,
+~1 h at two workers.
 
     OMP_NUM_THREADS=1 python benchmarks/success.py            # the grid; writes docs/results.md + PNG
     python benchmarks/success.py --workers 2                  # two cells at a time (one core each)
@@ -66,9 +68,9 @@ PINNED = ["optim.lr=1e-4", "preset.batch_size=16", "preset.world_model.warmup_st
 
 # The paper's component ablation (its Table 5): the DP4 encoder (points + voxels + state) throughout, the
 # world-model terms switched on one group at a time. "+dynamics" is the full DP4 cell (no overrides: the
-# grid's own DP4 cells of the task). A second task (where DP4 gains most) is one more entry here once the
-# main cells have said which; its cells are then added to the grid without touching the finished ones.
-ABLATION_TASKS = ("lift",)
+# grid's own DP4 cells of the task). Door joined a running grid (its cells added, the finished ones
+# untouched): see the docstring for why Door.
+ABLATION_TASKS = ("lift", "door")
 NO_DYNAMICS = ["encoder.use_dynamics=false", "encoder.lambda_4d=0"]
 ABLATION = {
     "base": ["encoder.world_model=false", "encoder.lambda_3d=0", "encoder.lambda_4d=0"],

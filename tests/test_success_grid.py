@@ -27,7 +27,7 @@ def test_cells_run_pattern_by_pattern_then_seed_by_seed(success, tmp_path):
     names = lambda chosen: [str(c.run_dir.relative_to(tmp_path)) for c in chosen]  # noqa: E731
 
     everything = names(success.runner.select_cells(cells, ["*"], tmp_path))
-    assert len(everything) == len(cells) == 48
+    assert len(everything) == len(cells) == 60  # 36 main cells, 12 ablation cells on Lift and on Door
     seeds = [int(name.rsplit("seed", 1)[1]) for name in everything]
     assert seeds == sorted(seeds)  # whole seeds first
     assert everything[:3] == ["lift-dp-seed0", "lift-dp3-seed0", "lift-dp4-seed0"]
@@ -38,7 +38,8 @@ def test_cells_run_pattern_by_pattern_then_seed_by_seed(success, tmp_path):
     chosen = names(success.runner.select_cells(cells, patterns, tmp_path))
     assert chosen == [
         "door-dp-seed1", "door-dp3-seed1", "door-dp4-seed1",
-        "ablation/lift-base-seed0", "ablation/lift-base-seed1", "ablation/lift-base-seed2",
+        "ablation/lift-base-seed0", "ablation/door-base-seed0", "ablation/lift-base-seed1",
+        "ablation/door-base-seed1", "ablation/lift-base-seed2", "ablation/door-base-seed2",
         "door-dp-seed0", "door-dp-seed2",
     ]  # fmt: skip
 
@@ -46,9 +47,10 @@ def test_cells_run_pattern_by_pattern_then_seed_by_seed(success, tmp_path):
 def test_a_second_ablation_task_adds_its_rows_and_leaves_the_grid_as_it_was(success, tmp_path):
     import dataclasses
 
-    grid, ablations = success.runner.make_cells(success.GRID, tmp_path)
-    wider = dataclasses.replace(success.GRID, ablation_tasks=("lift", "door"))
-    grid2, ablations2 = success.runner.make_cells(wider, tmp_path)
+    lift_only = dataclasses.replace(success.GRID, ablation_tasks=("lift",))  # the grid before Door joined
+    grid, ablations = success.runner.make_cells(lift_only, tmp_path)
+    assert success.GRID.ablation_tasks == ("lift", "door")
+    grid2, ablations2 = success.runner.make_cells(success.GRID, tmp_path)
     old = {c.run_dir: c.overrides for c in success.runner.all_cells(grid, ablations)}
     new = {c.run_dir: c.overrides for c in success.runner.all_cells(grid2, ablations2)}
     added = sorted(str(path.relative_to(tmp_path)) for path in new.keys() - old.keys())
