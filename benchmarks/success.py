@@ -166,6 +166,9 @@ def write_report(
         "## DP4 against DP3 and DP",
         "",
         *verdict(settings, grid),
+        "- what was tried to bring DP4's global branch level with DP3, and what its world model does to the "
+        "policy, measured on validation episodes: [world_model.md](world_model.md#does-the-policy-gain-from-it-the-validation-comparison), "
+        "[world_model_validation.md](world_model_validation.md), [results_lambdas.md](results_lambdas.md) (its loss weights)",
     ]
     for task, ablation in ablations.items():
         lines += [
