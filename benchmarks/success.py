@@ -66,6 +66,10 @@ EVAL_MAX_STEPS = {"lift": 80, "stack": 160, "door": 180, "can": 280}
 # eval.workers=1: the grid runs its cells side by side, one core each.
 PINNED = ["optim.lr=1e-4", "preset.batch_size=16", "preset.world_model.warmup_steps=150", "eval.workers=1"]
 
+# The project's goal, judged on the grid's tasks: DP4's top-5 mean at least this many points above DP3's,
+# averaged over the tasks.
+GOAL_POINTS = 10.0
+
 # The paper's component ablation (its Table 5): the DP4 encoder (points + voxels + state) throughout, the
 # world-model terms switched on one group at a time. "+dynamics" is the full DP4 cell (no overrides: the
 # grid's own DP4 cells of the task). Door joined a running grid (its cells added, the finished ones
@@ -165,7 +169,7 @@ def write_report(
         "",
         "## DP4 against DP3 and DP",
         "",
-        *verdict(settings, grid),
+        *verdict(settings, grid, goal=GOAL_POINTS),
         "- what was tried to bring DP4's global branch level with DP3, and what its world model does to the "
         "policy, measured on validation episodes: [world_model.md](world_model.md#does-the-policy-gain-from-it-the-validation-comparison), "
         "[world_model_validation.md](world_model_validation.md), [results_lambdas.md](results_lambdas.md) (its loss weights)",

@@ -101,6 +101,12 @@ def test_verdict_judges_each_task_from_its_finished_cells(grid, settings, tmp_pa
         "- **DP4's top-5 mean is above DP3's on 4 of 4 task(s), clearly (beyond the seeds' spread and twice "
         "the binomial error) on 1.** Elsewhere this grid does not show DP4 beating DP3."
     )
+    assert len(lines) == 5  # no goal asked for
+    # the four gaps above, unrounded (56.67 + 38.33 + 12.0 + 30.0), over 4: 34.25 points
+    assert verdict(settings, cells, goal=40)[5] == (
+        "- averaged over the tasks, DP4's top-5 mean is +34.2 points vs DP3's; the goal is +40: not met"
+    )
+    assert verdict(settings, cells, goal=10)[5].endswith("the goal is +10: met")
 
 
 def test_verdict_tallies_only_gains_over_dp3(grid, settings, tmp_path):
@@ -117,6 +123,11 @@ def test_verdict_tallies_only_gains_over_dp3(grid, settings, tmp_path):
     assert [line.split(":")[0] for line in lines[:2]] == ["- lift", "- door"] and "(clear: " in lines[0]
     assert lines[2].startswith("- **DP4's top-5 mean is above DP3's on 1 of 2 task(s), clearly") and (
         "on 1.** Elsewhere" in lines[2]
+    )
+    # The clear loss and the clear gain cancel: (-56.7 + 56.7) / 2, and only 2 of the 4 tasks so far
+    assert verdict(settings, cells, goal=10)[3] == (
+        "- averaged over the tasks (so far: 2 of 4 tasks), DP4's top-5 mean is +0.0 points vs DP3's; the goal "
+        "is +10: not met"
     )
 
 

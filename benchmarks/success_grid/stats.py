@@ -110,13 +110,14 @@ def seed_counts(first: list[float], second: list[float]) -> str:
     return f"{len(first)} and {len(second)} seeds"
 
 
-def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
+def verdict(settings: Settings, grid: list[Cell], *, goal: float | None = None) -> list[str]:
     """DP4 against DP3 (and DP) per task from the finished cells' top-5 means, and the tally against DP3.
 
     A task is compared once it has finished DP3 and DP4 cells; a method without a finished cell is left
     out of its comparisons. Each line gives the gap, its :class:`Gap` judgement and the seed counts.
+    With ``goal`` (points), a last line gives DP4's gap to DP3 averaged over the compared tasks against it.
     """
-    lines, wins, clear, compared = [], 0, 0, 0
+    lines, wins, clear, compared, gaps = [], 0, 0, 0, []
     for task in settings.tasks:
         by_method = {
             m: top5_of_finished([c for c in grid if c.task == task and c.method == m])
@@ -132,6 +133,7 @@ def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
             judged = gap(by_method["dp4"], by_method[other], settings.episodes(task))
             parts.append(f"{judged.points:+.1f} points vs {other} ({judged.reason})")
             if other == "dp3":
+                gaps.append(judged.points)
                 wins += judged.points > 0
                 clear += judged.clear and judged.points > 0
         lines.append(
@@ -144,6 +146,13 @@ def verdict(settings: Settings, grid: list[Cell]) -> list[str]:
         f"spread and twice the binomial error) on {clear}.**"
         + ("" if clear == compared else " Elsewhere this grid does not show DP4 beating DP3.")
     )
+    if goal is not None:
+        mean = statistics.fmean(gaps)
+        partial = "" if compared == len(settings.tasks) else f" (so far: {compared} of {len(settings.tasks)} tasks)"
+        lines.append(
+            f"- averaged over the tasks{partial}, DP4's top-5 mean is {mean:+.1f} points vs DP3's; the goal is "
+            f"{goal:+.0f}: {'met' if mean >= goal else 'not met'}"
+        )
     return lines
 
 
