@@ -65,7 +65,7 @@ def test_a_second_ablation_task_adds_its_rows_and_leaves_the_grid_as_it_was(succ
 
 def test_smoke_grid_runs_every_method_and_writes_the_report(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    command = [sys.executable, str(ROOT / "benchmarks" / "success.py"), "--smoke", "--workers", "2"]
+    command = [sys.executable, str(BENCHMARKS / "success.py"), "--smoke", "--workers", "2"]
     result = subprocess.run(
         [*command, "--root", str(tmp_path)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=900
     )

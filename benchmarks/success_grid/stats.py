@@ -117,7 +117,7 @@ def verdict(settings: Settings, grid: list[Cell], *, goal: float | None = None) 
     out of its comparisons. Each line gives the gap, its :class:`Gap` judgement and the seed counts.
     With ``goal`` (points), a last line gives DP4's gap to DP3 averaged over the compared tasks against it.
     """
-    lines, wins, clear, compared, gaps = [], 0, 0, 0, []
+    lines, clear, gaps = [], 0, []  # gaps: DP4 - DP3 in points, one per compared task
     for task in settings.tasks:
         by_method = {
             m: top5_of_finished([c for c in grid if c.task == task and c.method == m])
@@ -125,7 +125,6 @@ def verdict(settings: Settings, grid: list[Cell], *, goal: float | None = None) 
         }
         if not (by_method.get("dp4") and by_method.get("dp3")):
             continue
-        compared += 1
         parts = []
         for other in ("dp3", "dp"):
             if not by_method.get(other):
@@ -134,11 +133,11 @@ def verdict(settings: Settings, grid: list[Cell], *, goal: float | None = None) 
             parts.append(f"{judged.points:+.1f} points vs {other} ({judged.reason})")
             if other == "dp3":
                 gaps.append(judged.points)
-                wins += judged.points > 0
                 clear += judged.clear and judged.points > 0
         lines.append(
             f"- {task}: DP4 top-5 mean {', '.join(parts)}; {seed_counts(by_method['dp4'], by_method['dp3'])}"
         )
+    compared, wins = len(gaps), sum(points > 0 for points in gaps)
     if not compared:
         return ["- no task has finished DP3 and DP4 cells yet"]
     lines.append(
