@@ -31,7 +31,9 @@ from dp4rl.modules.encoders import (
     StateEncoder,
     make_observation_encoder,
 )
+from dp4rl.modules.encoders import voxel as voxel_module
 from dp4rl.modules.encoders.image import _SpatialSoftmax
+from dp4rl.modules.encoders.voxel import _scatter_conv3d
 
 STATE_DIM = 9
 V = 8
@@ -501,36 +503,74 @@ def test_voxel_encoder_feeds_the_robot_pose_into_its_coarsest_stage():
 
 
 @pytest.mark.parametrize("bf16", [False, True], ids=["float32", "bfloat16"])
-def test_voxel_encoder_convolves_the_shared_index_channels_once(bf16):
+@pytest.mark.parametrize("num_points", [10, 300], ids=["sparse", "dense"])
+def test_voxel_encoder_convolves_the_shared_index_channels_once(bf16, num_points):
     torch.manual_seed(0)
     encoder = GlobalVoxelEncoder(
         voxel_resolution=V, voxel_pose=True, state_dim=STATE_DIM, global_feature_dim=0, voxel_bf16=bf16
     )
-    points = torch.rand(4, 300, 3) - 0.5
-    grid = voxelize(points, torch.rand(4, 300, 3), None, ((-0.5, -0.5, -0.5), (0.5, 0.5, 0.5)), V)
+    points = torch.rand(4, num_points, 3) - 0.5
+    grid = voxelize(points, torch.rand(4, num_points, 3), None, ((-0.5, -0.5, -0.5), (0.5, 0.5, 0.5)), V)
     pose = torch.randn(4, STATE_DIM)
 
     def run(shared, grid):
         encoder.zero_grad()
         encoder._shared = shared
-        volume = encoder._unet(grid, pose)
+        # as forward runs it: under autocast with voxel_bf16
+        with torch.profiler.profile(record_shapes=True) as profile, torch.autocast("cpu", enabled=bf16):
+            volume = encoder._unet(grid, pose).float()
         volume.square().mean().backward()
-        return volume.detach(), [p.grad.clone() for p in encoder.parameters()]
+        # The varying channels' own convolution, if the stem convolved them densely.
+        dense = any(
+            "convolution" in e.key and e.input_shapes and e.input_shapes[0][1:2] == [7]
+            for e in profile.key_averages(group_by_input_shape=True)
+        )
+        return volume.detach(), [p.grad.clone() for p in encoder.parameters()], dense
 
     shared = encoder._shared
     assert shared is not None
-    # voxelize's grids: the index channels convolved once, the same sums in another order
-    (volume, grads), (reference, reference_grads) = run(shared, grid), run(None, grid)
-    tol = 2e-2 if bf16 else 1e-5
+    # voxelize's grids: the index channels convolved once, the others (zero in every empty voxel)
+    # through their occupied voxels when few are (float32 only): the same sums in another order
+    (volume, grads, dense), (reference, reference_grads, _) = run(shared, grid), run(None, grid)
+    occupancy = grid[:, -1].gt(0).float().mean().item()
+    assert dense == (bf16 or occupancy > voxel_module._SCATTER_MAX_OCCUPANCY)
+    assert occupancy < 0.05 if num_points == 10 else occupancy > 0.3
+    tol = 2e-2 if bf16 else 5e-5  # float32 sums in another order (float64 exactness: the test below)
     assert (volume - reference).norm() / reference.norm() < tol
-    for grad, expected in zip(grads, reference_grads, strict=True):
-        assert (grad - expected).norm() <= tol * expected.norm() + 1e-12
+    # Gradients in float32 only: in bfloat16 both the split and the plain UNet's differ from float32's
+    # by up to ~15% on some layers, and from each other by as much.
+    if not bf16:
+        for grad, expected in zip(grads, reference_grads, strict=True):
+            assert (grad - expected).norm() <= tol * expected.norm() + 1e-12
     # a batch whose index channels differ takes the plain convolution
     other = grid.clone()
     other[1, 6] += 0.1
-    (volume, grads), (reference, reference_grads) = run(shared, other), run(None, other)
+    (volume, grads, _), (reference, reference_grads, _) = run(shared, other), run(None, other)
     assert torch.equal(volume, reference)
     assert all(torch.equal(a, b) for a, b in zip(grads, reference_grads, strict=True))
+
+
+def test_scatter_conv3d_is_the_dense_convolution_of_a_sparse_grid():
+    torch.manual_seed(0)
+    size = (5, 7, 6)  # not cubic; active voxels on every face, so taps fall off the grid
+    grid = torch.randn(3, 4, *size, dtype=torch.float64)
+    active = torch.rand(3, *size) < 0.15
+    active[0, 0, 0, 0] = active[1, -1, -1, -1] = active[2, :, 0, :] = True
+    grid = (grid * active[:, None]).requires_grad_(True)
+    weight = torch.randn(6, 4, 3, 3, 3, dtype=torch.float64, requires_grad=True)
+    base = torch.randn(1, 6, *size, dtype=torch.float64).contiguous(memory_format=torch.channels_last_3d)
+    base.requires_grad_(True)
+    out = _scatter_conv3d(grid, weight, active, base)
+    expected = nn.functional.conv3d(grid, weight, padding=1) + base
+    assert out.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(out, expected, atol=1e-12, rtol=0)
+    upstream = torch.randn_like(expected)
+    grads = torch.autograd.grad(out, (grid, weight, base), upstream)
+    expected_grads = torch.autograd.grad(expected, (grid, weight, base), upstream)
+    # the grid's gradient is the dense one on the active voxels, which are all the scatter reads
+    torch.testing.assert_close(grads[0], expected_grads[0] * active[:, None], atol=1e-12, rtol=0)
+    for grad, reference in zip(grads[1:], expected_grads[1:], strict=True):
+        torch.testing.assert_close(grad, reference, atol=1e-12, rtol=0)
 
 
 # Switching oneDNN off warns that its TF32 mode has no Intel GPU to run on.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -29,6 +30,47 @@ def _norm(kind: str, channels: int, group_channels: int) -> nn.Module:
 
 def _same_in_every_grid(channels: torch.Tensor) -> bool:
     return torch.equal(channels, channels[:1].expand_as(channels))
+
+
+#: The stem convolves the varying channels through their non-zero voxels at most at this occupancy:
+#: ``benchmarks/voxel_stem.py`` measured the scatter 1.5x faster than oneDNN's dense convolution at 2%
+#: (batch 16, V = 16), 1.2x at 5%, 0.7x at 10%.
+_SCATTER_MAX_OCCUPANCY = 0.05
+
+
+@functools.lru_cache(maxsize=8)
+def _tap_targets(size: tuple[int, int, int], device: torch.device) -> torch.Tensor:
+    """``[X * Y * Z, 27]``: the output voxel that each tap of a 3x3x3 kernel (padding 1) sends each
+    input voxel to, as a row index in one grid, or -1 off the grid."""
+    # Tap (i, j, l) reads input p + (i, j, l) - 1 for output p: input q feeds output q + 1 - (i, j, l).
+    offsets = 1 - torch.tensor(list(itertools.product(range(3), repeat=3)))
+    coords = torch.stack(torch.meshgrid(*(torch.arange(s) for s in size), indexing="ij"), -1).reshape(-1, 1, 3)
+    target = coords + offsets
+    inside = ((target >= 0) & (target < torch.tensor(size))).all(-1)
+    return torch.where(inside, (target[..., 0] * size[1] + target[..., 1]) * size[2] + target[..., 2], -1).to(device)
+
+
+def _scatter_conv3d(
+    grid: torch.Tensor, weight: torch.Tensor, active: torch.Tensor, base: torch.Tensor
+) -> torch.Tensor:
+    """``base`` plus the 3x3x3 convolution (stride 1, padding 1, no bias) of ``grid [N, C, X, Y, Z]``, which
+    is zero outside ``active [N, X, Y, Z]``: each active voxel's 27 taps, scattered into the outputs they reach.
+
+    The same sums as the dense convolution in another order, in ``A x 27`` rows of work for ``A``
+    active voxels instead of ``N X Y Z``; differentiable w.r.t. ``weight``, ``grid`` and ``base``
+    (``[1, O, X, Y, Z]``, channels-last, added to every output). Returns ``[N, O, X, Y, Z]`` channels-last.
+    """
+    n, channels, *size = grid.shape
+    cells, out_channels = active[0].numel(), weight.shape[0]
+    frame, position = active.view(n, cells).nonzero().unbind(1)
+    features = grid.reshape(n, channels, cells)[frame, :, position]  # [A, C]
+    taps = (features @ weight.permute(1, 2, 3, 4, 0).reshape(channels, 27 * out_channels)).view(-1, out_channels)
+    targets = _tap_targets(tuple(size), grid.device)[position]  # [A, 27]
+    # A tap off the grid is zeroed and added to the frame's first output: fewer steps than dropping it.
+    taps = taps.index_fill(0, (targets.flatten() < 0).nonzero().squeeze(1), 0.0)
+    rows = (frame[:, None] * cells + targets.clamp_min(0)).flatten()
+    out = base.permute(0, 2, 3, 4, 1).reshape(cells, out_channels).repeat(n, 1).index_add_(0, rows, taps)
+    return out.view(n, *size, out_channels).permute(0, 4, 1, 2, 3)
 
 
 class _Conv3d(nn.Conv3d):
@@ -111,11 +153,15 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
 
     ``V`` must be divisible by 8 so that the three halvings and doublings land on the same sizes.
 
-    On :func:`~dp4rl.geometry.voxelize`'s 10-channel grids the first convolution treats the three
-    voxel-index channels apart: they are the same in every grid, so their share of the convolution is
-    computed once per call and added to every grid's (the same sum, in another order; 35% of the
-    first convolution's cost, its largest layer). A batch whose index channels differ (a grid from
-    elsewhere) takes the plain convolution.
+    On :func:`~dp4rl.geometry.voxelize`'s 10-channel grids the first convolution is split by input
+    channels. The three voxel-index channels are the same in every grid, so their share is computed
+    once per call and added to every grid's (35% of the first convolution's cost, its largest layer).
+    The other seven (mean xyz, mean rgb, occupancy) are zero in every empty voxel: when at most 5% of
+    the voxels hold a point (~2% in the cpu preset's Lift workspace), each occupied voxel's 27 taps
+    are scattered into the outputs they reach instead of convolving the whole grid (the first block's
+    forward+backward 13.4 -> 8.8 ms at batch 16, ``benchmarks/voxel_stem.py``). Both are the same sums
+    in another order. A batch whose index channels differ (a grid from elsewhere) and a batch of one
+    take the plain convolution; under bfloat16 autocast the seven are convolved densely.
 
     The paper uses InPlaceABN; here ``voxel_norm`` is ``"group"`` (``GroupNorm`` with ``voxel_group_channels``
     channels per group, the default) or ``"batch"`` (``BatchNorm3d``). GroupNorm is the default
@@ -292,17 +338,24 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         return tensordict
 
     def _stem(self, grid: torch.Tensor, layout: torch.memory_format) -> torch.Tensor:
-        """The first conv block, the channels shared by every grid convolved once (see the class doc)."""
+        """The first conv block, its convolution split by input channels (see the class doc)."""
         shared, varying = self._shared, self._varying
         if shared is None or grid.shape[0] < 2 or not _same_in_every_grid(grid[:, shared]):
             return self.stem(grid.contiguous(memory_format=layout))
         conv = self.stem[0]
         varying = varying.to(grid.device)
-        own = grid.index_select(1, varying).contiguous(memory_format=layout)
-        common = grid[:1, shared].contiguous(memory_format=layout)
-        x = conv._conv_forward(own, conv.weight[:, varying], None) + conv._conv_forward(
-            common, conv.weight[:, shared], None
-        )
+        own = grid.index_select(1, varying)
+        weight = conv.weight[:, varying]
+        common = conv._conv_forward(grid[:1, shared].contiguous(memory_format=layout), conv.weight[:, shared], None)
+        active = own.any(1)
+        if (
+            grid.dtype == torch.float32
+            and not torch.is_autocast_enabled(grid.device.type)
+            and active.sum() <= _SCATTER_MAX_OCCUPANCY * active.numel()
+        ):
+            x = _scatter_conv3d(own, weight, active, common)
+        else:
+            x = conv._conv_forward(own.contiguous(memory_format=layout), weight, None) + common
         return self.stem[1:](x)
 
     def _unet(self, grid: torch.Tensor, pose: torch.Tensor | None) -> torch.Tensor:
