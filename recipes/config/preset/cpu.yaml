@@ -4,8 +4,8 @@ num_demos: 40
 image_size: 84
 num_points: 256
 batch_size: 16
-num_updates: 2000
-eval_every: 1000
+num_updates: 2400
+eval_every: 1200
 eval_episodes: 20
 eval_workers: 2  # evaluation env processes: 2 use both cores while training waits (28 s less per 20-episode evaluation, same episodes)
 voxel_bounds: workspace   # the crop box at V=16 (a 2.7 m view at 16 voxels would be 17 cm each)
