@@ -32,6 +32,7 @@ on two free cores. Evaluation of failing episodes is most of it wherever DP3 is 
 from __future__ import annotations
 
 import datetime
+import math
 import os
 import platform
 import statistics
@@ -115,15 +116,27 @@ EXPERT_EPISODES = 50
 
 
 def curve_reading(cells: list[Cell], episodes: int) -> tuple[bool, str]:
-    """Whether the seeds' mean learning curve still rises at its last evaluation, and the curve in words."""
+    """Whether the seeds' mean learning curve still rises at its end, and the curve in words.
+
+    Rising: the mean of its last two evaluations is above the mean of the two before by more than the
+    binomial error of that difference (one evaluation against another, over the seeds): one step of
+    a curve sampled every few hundred updates is too noisy to read alone.
+    """
     curves = [c.success_rates() for c in cells]
     steps = sorted(set.intersection(*(set(curve) for curve in curves)))
     means = [statistics.mean(curve[s] for curve in curves) for s in steps]
     best = steps[max(range(len(means)), key=lambda i: (means[i], i))]
-    # A rise smaller than one evaluation's binomial error (over the seeds) is not a rise.
-    error = binomial_error(max(means), episodes, len(curves))
-    rising = len(means) > 1 and means[-1] - means[-2] > error
-    shape = "still rising at the last evaluation" if rising else "flat over the last two evaluations"
+    half = min(2, len(means) // 2)
+    rising = False
+    if half:
+        late, early = means[-half:], means[-2 * half : -half]
+        error = math.sqrt(2) * binomial_error(statistics.mean(late + early), episodes, len(curves))
+        rising = statistics.mean(late) - statistics.mean(early) > error
+    shape = (
+        f"still rising (its last {half} evaluation(s) above the {half} before)"
+        if rising
+        else "not rising beyond its binomial error at the end"
+    )
     points = ", ".join(f"{100 * m:.0f}" for m in means)
     return rising, f"best at update {best} of {steps[-1]}, {shape} ({points} % at updates {steps})"
 
@@ -146,7 +159,7 @@ def published_gap(settings: Settings, grid: list[Cell]) -> list[str]:
         elif rising:
             reading = "below, and the curve still rises: the smaller budget is the likely gap"
         else:
-            reading = "below, on a flat curve: more updates alone are unlikely to close it"
+            reading = "below, on a curve that has stopped rising: the smaller budget alone is not shown to be the gap"
         lines.append(
             f"- {task}: our DP3 {ours:.1f} vs published {published.mean:.0f} ({delta:+.1f} points; "
             f"{len(cells)} seed(s)): {reading}; curve {curve}"

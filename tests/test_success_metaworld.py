@@ -37,14 +37,18 @@ def test_the_published_gap_is_read_from_the_learning_curves(bench, tmp_path):
     grid, _ = bench.runner.make_cells(bench.GRID, tmp_path)
     finish(grid, "mw_hammer", "dp3", [0.1, 0.2, 0.3, 0.45, 0.6])  # 33 vs 76 published, still rising
     finish(grid, "mw_assembly", "dp3", [0.4, 0.5, 0.5, 0.5, 0.5])  # 48 vs 99, flat
+    # a last step within the error, after a clear rise: rising (the last two against the two before)
+    finish(grid, "mw_stick_push", "dp3", [0.05, 0.15, 0.35, 0.65, 0.7])
     finish(grid, "mw_button_press", "dp3", [1.0, 1.0, 1.0, 1.0, 1.0])  # 100 vs 100
     lines = {line.split(":")[0].strip("- "): line for line in bench.published_gap(bench.GRID, grid)}
-    assert set(lines) == {"mw_hammer", "mw_assembly", "mw_button_press"}  # unfinished tasks are left out
+    assert set(lines) == {"mw_hammer", "mw_assembly", "mw_button_press", "mw_stick_push"}  # unfinished: left out
     assert "our DP3 33.0 vs published 76 (-43.0 points; 3 seed(s))" in lines["mw_hammer"]
     assert "the smaller budget is the likely gap" in lines["mw_hammer"]
     assert "best at update 1500 of 1500, still rising" in lines["mw_hammer"]
-    assert "on a flat curve: more updates alone are unlikely to close it" in lines["mw_assembly"]
+    assert "on a curve that has stopped rising: the smaller budget alone is not shown" in lines["mw_assembly"]
+    assert "not rising beyond its binomial error" in lines["mw_assembly"]
     assert "within twice the binomial error" in lines["mw_button_press"]
+    assert "still rising (its last 2 evaluation(s) above the 2 before)" in lines["mw_stick_push"]
 
 
 def test_smoke_runs_both_methods_and_writes_the_report(tmp_path):
