@@ -159,7 +159,7 @@ def published_gap(settings: Settings, grid: list[Cell]) -> list[str]:
         elif rising:
             reading = "below, and the curve still rises: the smaller budget is the likely gap"
         else:
-            reading = "below, on a curve that has stopped rising: the smaller budget alone is not shown to be the gap"
+            reading = "below, and the curve's end does not rise beyond its error: the budget is not shown to be the gap"
         lines.append(
             f"- {task}: our DP3 {ours:.1f} vs published {published.mean:.0f} ({delta:+.1f} points; "
             f"{len(cells)} seed(s)): {reading}; curve {curve}"

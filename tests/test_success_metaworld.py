@@ -45,7 +45,7 @@ def test_the_published_gap_is_read_from_the_learning_curves(bench, tmp_path):
     assert "our DP3 33.0 vs published 76 (-43.0 points; 3 seed(s))" in lines["mw_hammer"]
     assert "the smaller budget is the likely gap" in lines["mw_hammer"]
     assert "best at update 1500 of 1500, still rising" in lines["mw_hammer"]
-    assert "on a curve that has stopped rising: the smaller budget alone is not shown" in lines["mw_assembly"]
+    assert "does not rise beyond its error: the budget is not shown to be the gap" in lines["mw_assembly"]
     assert "not rising beyond its binomial error" in lines["mw_assembly"]
     assert "within twice the binomial error" in lines["mw_button_press"]
     assert "still rising (its last 2 evaluation(s) above the 2 before)" in lines["mw_stick_push"]
