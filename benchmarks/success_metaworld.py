@@ -287,7 +287,8 @@ def main() -> None:
     grid, _ = runner.make_cells(settings, root)
     started = time.perf_counter()
     failed = runner.run_cells(grid, root, args, tag="metaworld")
-    report.plot_curves(settings, grid, plot)
+    published = {task: (PUBLISHED[task].mean, "DP3 published") for task in settings.tasks}
+    report.plot_curves(settings, grid, plot, references=published)
     workers = 0 if args.report_only else args.workers
     write_report(settings, grid, out, plot, time.perf_counter() - started, workers)
     runner.conclude(out, plot, failed, tag="metaworld")

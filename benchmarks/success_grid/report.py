@@ -123,8 +123,11 @@ def world_model_settings(grid: list[Cell]) -> str:
     )
 
 
-def plot_curves(settings: Settings, grid: list[Cell], path: Path) -> None:
-    """Success vs updates, one panel per task, one line per method: the mean over seeds, band = min..max."""
+def plot_curves(
+    settings: Settings, grid: list[Cell], path: Path, references: dict[str, tuple[float, str]] | None = None
+) -> None:
+    """Success vs updates, one panel per task, one line per method: the mean over seeds, band = min..max;
+    ``references`` draws a dashed level per task, ``{task: (success in %, label)}`` (a published number)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -145,6 +148,9 @@ def plot_curves(settings: Settings, grid: list[Cell], path: Path) -> None:
                 label=f"{method} ({len(curves)} seeds)",
             )
             axis.fill_between(steps, [min(v) for v in values], [max(v) for v in values], alpha=0.2)
+        if references and task in references and axis.has_data():
+            level, label = references[task]
+            axis.axhline(level, color="black", linestyle="--", linewidth=1, label=label)
         axis.set(title=task, xlabel="updates", ylabel="success (%)", ylim=(-5, 105))
         axis.grid(alpha=0.3)
         if axis.has_data():
