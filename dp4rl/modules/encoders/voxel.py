@@ -156,8 +156,8 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
     On :func:`~dp4rl.geometry.voxelize`'s 10-channel grids the first convolution is split by input
     channels. The three voxel-index channels are the same in every grid, so their share is computed
     once per call and added to every grid's (35% of the first convolution's cost, its largest layer).
-    The other seven (mean xyz, mean rgb, occupancy) are zero in every empty voxel: when at most 5% of
-    the voxels hold a point (~2% in the cpu preset's Lift workspace), each occupied voxel's 27 taps
+    The other seven (mean xyz, mean rgb, occupancy) are zero in every empty voxel: on CPU, when at most
+    5% of the voxels hold a point (~2% in the cpu preset's Lift workspace), each occupied voxel's 27 taps
     are scattered into the outputs they reach instead of convolving the whole grid (the first block's
     forward+backward 13.4 -> 8.8 ms at batch 16, ``benchmarks/voxel_stem.py``). Both are the same sums
     in another order. A batch whose index channels differ (a grid from elsewhere) and a batch of one
@@ -348,8 +348,11 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         weight = conv.weight[:, varying]
         common = conv._conv_forward(grid[:1, shared].contiguous(memory_format=layout), conv.weight[:, shared], None)
         active = own.any(1)
+        # CPU only: measured there; on a GPU the dense convolution is microseconds and the scatter's
+        # occupancy count would synchronize the device.
         if (
-            grid.dtype == torch.float32
+            grid.device.type == "cpu"
+            and grid.dtype == torch.float32
             and not torch.is_autocast_enabled(grid.device.type)
             and active.sum() <= _SCATTER_MAX_OCCUPANCY * active.numel()
         ):
