@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -63,6 +64,21 @@ def test_a_second_ablation_task_adds_its_rows_and_leaves_the_grid_as_it_was(succ
         dataclasses.replace(success.GRID, ablation_tasks=())
 
 
+def test_the_time_line_gives_cpu_time_for_the_cells_that_record_it(success, tmp_path):
+    grid, _ = success.runner.make_cells(success.GRID, tmp_path)
+    records = [
+        {"wall_seconds": 600.0, "cpu_seconds": 240.0},  # paused for 6 of its 10 minutes
+        {"wall_seconds": 300.0},  # an older runner's record: wall time only
+    ]
+    for cell, record in zip(grid[:2], records, strict=True):
+        cell.run_dir.mkdir(parents=True)
+        (cell.run_dir / "cell.json").write_text(json.dumps(record))
+    line = success.report.wall_time(grid, 60.0, 2)
+    assert line.startswith("- wall time: 15.0 min of recipe runs in total, 4.0 min of CPU time over the 1 of 2")
+    assert "(this invocation: 1.0 min, 2 cell(s) at a time)" in line
+    assert "CPU time" not in success.report.wall_time(grid[1:], 0.0, 1)
+
+
 def test_smoke_grid_runs_every_method_and_writes_the_report(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     command = [sys.executable, str(BENCHMARKS / "success.py"), "--smoke", "--workers", "2"]
@@ -75,6 +91,7 @@ def test_smoke_grid_runs_every_method_and_writes_the_report(tmp_path):
         assert re.search(rf"^\| {method} \| \d+\.\d \| \d+\.\d \| 1/1 \|$", report, re.MULTILINE), method
     assert "## DP4 against DP3 and DP" in report and "- lift: DP4 top-5 mean" in report
     assert "| base |" in report and "| +dynamics |" in report and "incomplete" not in report
+    assert "of CPU time over the 4 of 4 cells that record it" in report  # wait4's record of each run
     assert (tmp_path / "results_success.png").stat().st_size > 0
     # Finished cells are not rerun.
     again = subprocess.run(

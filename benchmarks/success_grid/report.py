@@ -64,9 +64,16 @@ def git_commit(outputs: list[Path]) -> str:
 
 
 def wall_time(cells: list[Cell], wall: float, workers: int) -> str:
-    """The report line on time: all recipe runs of ``cells`` so far, and this invocation's ``wall`` seconds."""
+    """The report line on time: all recipe runs of ``cells`` so far, and this invocation's ``wall`` seconds.
+
+    Wall time counts the minutes a run was paused; CPU time does not, and is given for the cells that
+    record it (cells run before :func:`~success_grid.runner.run_cell` recorded it have none).
+    """
+    ran = [c for c in cells if c.wall_seconds]
+    timed = [c.cpu_seconds for c in ran if c.cpu_seconds is not None]
+    cpu = f", {duration(sum(timed))} of CPU time over the {len(timed)} of {len(ran)} cells that record it" if timed else ""
     return (
-        f"- wall time: {duration(sum(c.wall_seconds for c in cells))} of recipe runs in total "
+        f"- wall time: {duration(sum(c.wall_seconds for c in cells))} of recipe runs in total{cpu} "
         f"(this invocation: {duration(wall)}, {workers} cell(s) at a time); one torch thread per run"
     )
 

@@ -128,11 +128,21 @@ class Cell:
         # A cell run before the recipe wrote summaries kept a checkpoint per evaluation, the last one final.
         return (self.run_dir / "checkpoints" / f"step{self.updates}.pt").is_file()
 
+    def _record(self) -> dict:
+        """``cell.json``, written by :func:`run_cell` after each run of the recipe (empty before the first)."""
+        record = self.run_dir / "cell.json"
+        return json.loads(record.read_text()) if record.is_file() else {}
+
     @property
     def wall_seconds(self) -> float:
-        """Wall seconds of all the runs of this cell so far (``cell.json``, written by :func:`run_cell`)."""
-        record = self.run_dir / "cell.json"
-        return json.loads(record.read_text())["wall_seconds"] if record.is_file() else 0.0
+        """Wall seconds of all the runs of this cell so far (paused time included)."""
+        return self._record().get("wall_seconds", 0.0)
+
+    @property
+    def cpu_seconds(self) -> float | None:
+        """CPU seconds (user + system, the recipe and its worker processes) of all its runs so far;
+        ``None`` for a cell whose runs predate this record."""
+        return self._record().get("cpu_seconds")
 
     def success_rates(self) -> dict[int, float]:
         """Success rate per evaluated update; a resumed run may re-log an update, the last entry wins."""
@@ -238,12 +248,19 @@ def run_cell(cell: Cell) -> float:
     with open(log_path, "a") as log:
         log.write(f"$ {' '.join(command)}\n")
         log.flush()
-        result = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+        # wait4 gives this child's own resource use (its waited-for workers included), which threads
+        # running other cells would mix up in RUSAGE_CHILDREN; CPU time is what pauses do not inflate.
+        _, status, usage = os.wait4(process.pid, 0)
     seconds = time.perf_counter() - started
-    record = {"command": command, "wall_seconds": cell.wall_seconds + seconds}
+    returncode = os.waitstatus_to_exitcode(status)
+    # None once a run's CPU time went unrecorded (an older runner's record): a partial sum would read as the whole.
+    known = cell.cpu_seconds if cell.wall_seconds else 0.0
+    cpu = None if known is None else known + usage.ru_utime + usage.ru_stime
+    record = {"command": command, "wall_seconds": cell.wall_seconds + seconds, "cpu_seconds": cpu}
     (cell.run_dir / "cell.json").write_text(json.dumps(record, indent=1))
-    if result.returncode != 0:
-        raise RuntimeError(f"{cell.run_dir.name}: the recipe exited with {result.returncode}; see {log_path}")
+    if returncode != 0:
+        raise RuntimeError(f"{cell.run_dir.name}: the recipe exited with {returncode}; see {log_path}")
     if not cell.finished:
         raise RuntimeError(
             f"{cell.run_dir.name}: the recipe ended before {cell.updates} updates ({cell.summary}); see {log_path}"
