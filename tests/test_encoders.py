@@ -571,6 +571,9 @@ def test_scatter_conv3d_is_the_dense_convolution_of_a_sparse_grid():
     torch.testing.assert_close(grads[0], expected_grads[0] * active[:, None], atol=1e-12, rtol=0)
     for grad, reference in zip(grads[1:], expected_grads[1:], strict=True):
         torch.testing.assert_close(grad, reference, atol=1e-12, rtol=0)
+    # nothing active: every output is the base
+    empty = _scatter_conv3d(torch.zeros_like(grid), weight, torch.zeros_like(active), base)
+    torch.testing.assert_close(empty, base.expand_as(empty), atol=0, rtol=0)
 
 
 # Switching oneDNN off warns that its TF32 mode has no Intel GPU to run on.
