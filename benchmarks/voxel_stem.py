@@ -38,34 +38,27 @@ def grids(occupancy: float, seed: int = 0) -> torch.Tensor:
     return voxelize(points, torch.rand(BATCH, num, 3, generator=gen), None, BOX, V)
 
 
-def with_threshold(threshold: float, fn):
-    """``fn`` run with the encoder's scatter threshold at ``threshold`` (``-1``: always dense)."""
-
-    def run() -> None:
-        saved = voxel_module._SCATTER_MAX_OCCUPANCY
-        voxel_module._SCATTER_MAX_OCCUPANCY = threshold
-        try:
-            fn()
-        finally:
-            voxel_module._SCATTER_MAX_OCCUPANCY = saved
-
-    return run
+def occupancy(grid: torch.Tensor) -> float:
+    """The fraction of voxels holding a point (the occupancy channel)."""
+    return grid[:, -1].gt(0).float().mean().item()
 
 
-def stem_step(encoder: GlobalVoxelEncoder, grid: torch.Tensor):
-    def step() -> None:
-        encoder.zero_grad(set_to_none=True)
-        encoder._stem(grid, torch.channels_last_3d).sum().backward()
+def both_ways(encoder: GlobalVoxelEncoder, loss) -> dict:
+    """One forward+backward of ``loss()`` (a scalar of the encoder's output), with the scatter stem and dense."""
 
-    return step
+    def step(threshold: float):
+        def run() -> None:
+            saved = voxel_module._SCATTER_MAX_OCCUPANCY
+            voxel_module._SCATTER_MAX_OCCUPANCY = threshold  # 1: scatter at any occupancy; -1: always dense
+            try:
+                encoder.zero_grad(set_to_none=True)
+                loss().backward()
+            finally:
+                voxel_module._SCATTER_MAX_OCCUPANCY = saved
 
+        return run
 
-def unet_step(encoder: GlobalVoxelEncoder, grid: torch.Tensor):
-    def step() -> None:
-        encoder.zero_grad(set_to_none=True)
-        encoder._unet(grid, None).square().mean().backward()
-
-    return step
+    return {"scatter": step(1.0), "dense": step(-1.0)}
 
 
 def main() -> None:
@@ -78,26 +71,18 @@ def main() -> None:
           f"threshold {voxel_module._SCATTER_MAX_OCCUPANCY}; medians of {args.repeats} interleaved rounds\n")
     print(load_average())
     rows = []
-    for occupancy in OCCUPANCIES:
-        grid = grids(occupancy)
-        measured = grid[:, -1].gt(0).float().mean().item()
-        timings = time_interleaved(
-            {mode: with_threshold(threshold, stem_step(encoder, grid)) for mode, threshold in
-             (("scatter", 1.0), ("dense", -1.0))},
-            repeats=args.repeats,
-        )
+    for target in OCCUPANCIES:
+        grid = grids(target)
+        stem = both_ways(encoder, lambda grid=grid: encoder._stem(grid, torch.channels_last_3d).sum())
+        timings = time_interleaved(stem, repeats=args.repeats)
         scatter, dense = timings["scatter"], timings["dense"]
-        rows.append((f"{100 * measured:.1f}%", f"{scatter.cpu_ms:.2f} / {scatter.wall_ms:.2f}",
+        rows.append((f"{100 * occupancy(grid):.1f}%", f"{scatter.cpu_ms:.2f} / {scatter.wall_ms:.2f}",
                      f"{dense.cpu_ms:.2f} / {dense.wall_ms:.2f}", f"{(dense / scatter).cpu_ms:.2f}x"))
     print_table(("occupied voxels", "scatter ms (CPU / wall)", "dense ms (CPU / wall)", "dense / scatter"), rows)
 
     grid = grids(0.02)
-    timings = time_interleaved(
-        {mode: with_threshold(threshold, unet_step(encoder, grid)) for mode, threshold in
-         (("scatter", 1.0), ("dense", -1.0))},
-        repeats=args.repeats,
-    )
-    print(f"\nThe whole UNet forward+backward at {100 * grid[:, -1].gt(0).float().mean().item():.1f}% occupancy: "
+    timings = time_interleaved(both_ways(encoder, lambda: encoder._unet(grid, None).square().mean()), repeats=args.repeats)
+    print(f"\nThe whole UNet forward+backward at {100 * occupancy(grid):.1f}% occupancy: "
           f"scatter stem {timings['scatter'].cpu_ms:.1f} ms, dense stem {timings['dense'].cpu_ms:.1f} ms (CPU)")
     print(load_average())
 

@@ -33,7 +33,6 @@ from dp4rl.modules.encoders import (
 )
 from dp4rl.modules.encoders import voxel as voxel_module
 from dp4rl.modules.encoders.image import _SpatialSoftmax
-from dp4rl.modules.encoders.voxel import _scatter_conv3d
 
 STATE_DIM = 9
 V = 8
@@ -560,7 +559,7 @@ def test_scatter_conv3d_is_the_dense_convolution_of_a_sparse_grid():
     weight = torch.randn(6, 4, 3, 3, 3, dtype=torch.float64, requires_grad=True)
     base = torch.randn(1, 6, *size, dtype=torch.float64).contiguous(memory_format=torch.channels_last_3d)
     base.requires_grad_(True)
-    out = _scatter_conv3d(grid, weight, active, base)
+    out = voxel_module._scatter_conv3d(grid, weight, active, base)
     expected = nn.functional.conv3d(grid, weight, padding=1) + base
     assert out.is_contiguous(memory_format=torch.channels_last_3d)
     torch.testing.assert_close(out, expected, atol=1e-12, rtol=0)
@@ -572,7 +571,7 @@ def test_scatter_conv3d_is_the_dense_convolution_of_a_sparse_grid():
     for grad, reference in zip(grads[1:], expected_grads[1:], strict=True):
         torch.testing.assert_close(grad, reference, atol=1e-12, rtol=0)
     # nothing active: every output is the base
-    empty = _scatter_conv3d(torch.zeros_like(grid), weight, torch.zeros_like(active), base)
+    empty = voxel_module._scatter_conv3d(torch.zeros_like(grid), weight, torch.zeros_like(active), base)
     torch.testing.assert_close(empty, base.expand_as(empty), atol=0, rtol=0)
 
 

@@ -70,7 +70,7 @@ def wall_time(cells: list[Cell], wall: float, workers: int) -> str:
     record it (cells run before :func:`~success_grid.runner.run_cell` recorded it have none).
     """
     ran = [c for c in cells if c.wall_seconds]
-    timed = [c.cpu_seconds for c in ran if c.cpu_seconds is not None]
+    timed = [seconds for seconds in (c.cpu_seconds for c in ran) if seconds is not None]
     cpu = f", {duration(sum(timed))} of CPU time over the {len(timed)} of {len(ran)} cells that record it" if timed else ""
     return (
         f"- wall time: {duration(sum(c.wall_seconds for c in cells))} of recipe runs in total{cpu} "

@@ -254,10 +254,11 @@ def run_cell(cell: Cell) -> float:
         _, status, usage = os.wait4(process.pid, 0)
     seconds = time.perf_counter() - started
     returncode = os.waitstatus_to_exitcode(status)
+    previous = cell._record()
     # None once a run's CPU time went unrecorded (an older runner's record): a partial sum would read as the whole.
-    known = cell.cpu_seconds if cell.wall_seconds else 0.0
+    known = previous.get("cpu_seconds") if previous else 0.0
     cpu = None if known is None else known + usage.ru_utime + usage.ru_stime
-    record = {"command": command, "wall_seconds": cell.wall_seconds + seconds, "cpu_seconds": cpu}
+    record = {"command": command, "wall_seconds": previous.get("wall_seconds", 0.0) + seconds, "cpu_seconds": cpu}
     (cell.run_dir / "cell.json").write_text(json.dumps(record, indent=1))
     if returncode != 0:
         raise RuntimeError(f"{cell.run_dir.name}: the recipe exited with {returncode}; see {log_path}")

@@ -347,15 +347,15 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         own = grid.index_select(1, varying)
         weight = conv.weight[:, varying]
         common = conv._conv_forward(grid[:1, shared].contiguous(memory_format=layout), conv.weight[:, shared], None)
-        active = own.any(1)
         # CPU only: measured there; on a GPU the dense convolution is microseconds and the scatter's
         # occupancy count would synchronize the device.
-        if (
+        scatter = (
             grid.device.type == "cpu"
             and grid.dtype == torch.float32
             and not torch.is_autocast_enabled(grid.device.type)
-            and active.sum() <= _SCATTER_MAX_OCCUPANCY * active.numel()
-        ):
+        )
+        active = own.any(1) if scatter else None  # the occupancy pass only where the scatter may run
+        if scatter and active.sum() <= _SCATTER_MAX_OCCUPANCY * active.numel():
             x = _scatter_conv3d(own, weight, active, common)
         else:
             x = conv._conv_forward(own.contiguous(memory_format=layout), weight, None) + common
