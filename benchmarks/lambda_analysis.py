@@ -112,8 +112,8 @@ def write_report(settings: Settings, rows: dict[str, list[runner.Cell]], out, sm
 def main() -> None:
     args = runner.grid_arguments(__doc__.splitlines()[0], "runs/lambdas", "docs/results_lambdas.md").parse_args()
     settings = SMOKE if args.smoke else GRID
-    root, out, _ = runner.report_paths(args, "runs/lambdas", "docs/results_lambdas.md")
-    _, ablations = runner.make_cells(settings, root)
+    root, out, _, results = runner.report_paths(args, "runs/lambdas", "docs/results_lambdas.md")
+    _, ablations = runner.make_cells(settings, root, results)
     started = time.perf_counter()
     failed = runner.run_cells(runner.all_cells([], ablations), root, args, tag="lambdas")
     workers = 0 if args.report_only else args.workers

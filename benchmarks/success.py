@@ -141,6 +141,7 @@ def write_report(
         f"- machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPUs, Python {platform.python_version()}; load average at the end: {load}",
         f"- commit: {report.git_commit([out, plot])}",
+        *report.cell_commits(cells),
         report.wall_time(cells, wall, workers),
         f"- budget per cell: preset `{settings.preset}`, demos {settings.num_demos} (one demo set per task, shared "
         f"by every method and seed), updates {settings.updates}, evaluation every {settings.eval_every} "
@@ -194,8 +195,8 @@ def write_report(
 def main() -> None:
     args = runner.grid_arguments(__doc__.splitlines()[0], "runs/success", "docs/results.md").parse_args()
     settings = SMOKE if args.smoke else GRID
-    root, out, plot = runner.report_paths(args, "runs/success", "docs/results.md")
-    grid, ablations = runner.make_cells(settings, root)
+    root, out, plot, results = runner.report_paths(args, "runs/success", "docs/results.md")
+    grid, ablations = runner.make_cells(settings, root, results)
     started = time.perf_counter()
     failed = runner.run_cells(runner.all_cells(grid, ablations), root, args, tag="success")
     report.plot_curves(settings, grid, plot)

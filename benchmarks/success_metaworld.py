@@ -246,6 +246,7 @@ def write_report(
         f"{platform.platform()}, {os.cpu_count()} CPUs, Python {platform.python_version()}; load average at "
         f"the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())}",
         f"- commit: {report.git_commit([out, plot])}",
+        *report.cell_commits(grid),
         report.wall_time(grid, wall, workers),
         report.binomial_note(settings),
         *report.overrides(settings),
@@ -283,8 +284,8 @@ def main() -> None:
         __doc__.splitlines()[0], "runs/success_metaworld", "docs/results_metaworld.md"
     ).parse_args()
     settings = SMOKE if args.smoke else GRID
-    root, out, plot = runner.report_paths(args, "runs/success_metaworld", "docs/results_metaworld.md")
-    grid, _ = runner.make_cells(settings, root)
+    root, out, plot, results = runner.report_paths(args, "runs/success_metaworld", "docs/results_metaworld.md")
+    grid, _ = runner.make_cells(settings, root, results)
     started = time.perf_counter()
     failed = runner.run_cells(grid, root, args, tag="metaworld")
     published = {task: (PUBLISHED[task].mean, "DP3 published") for task in settings.tasks}

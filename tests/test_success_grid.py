@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -100,3 +101,16 @@ def test_smoke_grid_runs_every_method_and_writes_the_report(tmp_path):
     assert (
         again.returncode == 0 and "4 cells in" in again.stdout and "4 finished, 0 to run now" in again.stdout
     )
+    # Each finished cell kept its result: the report reads them once the run folders are gone.
+    kept = sorted(path.name for path in (tmp_path / "results").rglob("*.json"))
+    assert len(kept) == 4 and "lift-dp4-seed0.json" in kept
+    for path in tmp_path.iterdir():
+        if path.is_dir() and path.name not in ("results", "demos"):
+            shutil.rmtree(path)
+    before = report
+    gone = subprocess.run(
+        [*command, "--root", str(tmp_path), "--report-only"], capture_output=True, text=True, env=env, cwd=ROOT
+    )
+    assert gone.returncode == 0 and "4 finished, 0 to run now" in gone.stdout, gone.stdout[-2000:] + gone.stderr
+    tables = lambda text: [line for line in text.splitlines() if line.startswith("| ")]  # noqa: E731
+    assert tables((tmp_path / "results.md").read_text()) == tables(before)

@@ -152,3 +152,28 @@ def test_ablation_rows_are_judged_against_base(grid, settings, tmp_path):
 def test_examples_in_the_docstrings_run(grid, module):
     results = doctest.testmod(importlib.import_module(f"success_grid.{module}"))
     assert results.attempted > 0 and results.failed == 0
+
+
+def test_a_finished_cell_is_read_from_its_kept_result_once_its_run_folder_is_gone(grid, settings, tmp_path):
+    import dataclasses
+    import shutil
+
+    from success_grid.report import cell_commits
+    from success_grid.runner import keep_result, make_cells
+
+    results = tmp_path / "results"
+    cells, _ = make_cells(settings, tmp_path / "machine-a", results)
+    finish(cells, "lift", "dp3", [0.3, 0.35])
+    for cell in cells[3:5]:  # lift-dp3 seeds 0 and 1
+        keep_result(cell, {"wall_seconds": 600.0, "cpu_seconds": 240.0})
+    shutil.rmtree(tmp_path / "machine-a")  # the machine that ran them is gone
+
+    again, _ = make_cells(settings, tmp_path / "machine-b", results)
+    assert [c.run_dir.name for c in again if c.finished] == ["lift-dp3-seed0", "lift-dp3-seed1"]
+    assert again[3].success_rates() == {200: 0.3, 400: 0.3, 600: 0.3}
+    assert (again[4].wall_seconds, again[4].cpu_seconds) == (600.0, 240.0)
+    assert len(cell_commits(again)) == 1 and cell_commits(again)[0].endswith(" (2)")
+    # A kept result of another budget is not this cell's: a grid with more updates reruns it.
+    longer = dataclasses.replace(settings, updates=dict.fromkeys(TASKS, 800))
+    rerun, _ = make_cells(longer, tmp_path / "machine-b", results)
+    assert not any(c.finished for c in rerun) and rerun[3].success_rates() == {}

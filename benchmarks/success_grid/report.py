@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import statistics
 import subprocess
+from collections import Counter
 from pathlib import Path
 
 from success_grid.runner import REPO, Cell, Settings, recipe_config
@@ -61,6 +62,19 @@ def git_commit(outputs: list[Path]) -> str:
     excluded = [f":(exclude){path.resolve()}" for path in outputs if path.resolve().is_relative_to(REPO)]
     dirty = git("status", "--porcelain", "--untracked-files=no", "--", str(REPO), *excluded)
     return commit + (" (with uncommitted changes)" if dirty else "")
+
+
+def cell_commits(cells: list[Cell]) -> list[str]:
+    """The report line on the commits the finished cells ran at, as their kept results record them.
+
+    A grid resumed on another machine can hold cells of several commits; a cell whose result is not kept
+    (no results folder) counts as ``not recorded``.
+    """
+    commits = Counter(c.kept().get("commit", "not recorded") for c in cells if c.finished)
+    if not commits:
+        return []
+    parts = [f"`{commit[:10]}` ({count})" for commit, count in commits.most_common()]
+    return [f"- finished cells ran at: {', '.join(parts)}"]
 
 
 def wall_time(cells: list[Cell], wall: float, workers: int) -> str:

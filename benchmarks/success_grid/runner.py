@@ -2,7 +2,10 @@
 
 Every cell is one run of ``recipes/dp4_robosuite.py`` as a one-thread subprocess with the grid's
 budget. A cell whose ``summary.json`` says it finished its updates is never rerun; an interrupted cell
-continues from its last checkpoint (``resume=true``), so a grid resumes after any interruption.
+continues from its last checkpoint (``resume=true``), so a grid resumes after any interruption. A
+finished cell also leaves its result (its overrides, success curve, time and commit) in a small JSON
+file meant to be committed (``benchmarks/results/<grid>/``): the report reads a cell from there once
+its run folder is gone, so a grid spread over machines that do not keep ``runs/`` still adds up.
 """
 
 from __future__ import annotations
@@ -114,6 +117,8 @@ class Cell:
     run_dir: Path
     updates: int
     overrides: list[str]
+    #: Where the finished cell's result is kept (see :func:`run_cell`); ``None``: nowhere but ``run_dir``.
+    result: Path | None = None
 
     @property
     def summary(self) -> Path:
@@ -121,7 +126,21 @@ class Cell:
         return self.run_dir / "summary.json"
 
     @property
+    def budget(self) -> list[str]:
+        """Its overrides without the paths, which differ between machines: what a kept result must match."""
+        return [o for o in self.overrides if not o.startswith(("run_dir=", "data.root="))]
+
+    def kept(self) -> dict:
+        """Its kept result, if one was written for this budget (a result of other overrides is not this cell's)."""
+        if self.result is None or not self.result.is_file():
+            return {}
+        kept = json.loads(self.result.read_text())
+        return kept if kept["budget"] == self.budget else {}
+
+    @property
     def finished(self) -> bool:
+        if self.kept():
+            return True
         if self.summary.is_file():
             summary = json.loads(self.summary.read_text())
             return summary["finished"] and summary["updates"] == self.updates
@@ -136,19 +155,19 @@ class Cell:
     @property
     def wall_seconds(self) -> float:
         """Wall seconds of all the runs of this cell so far (paused time included)."""
-        return self._record().get("wall_seconds", 0.0)
+        return (self._record() or self.kept()).get("wall_seconds", 0.0)
 
     @property
     def cpu_seconds(self) -> float | None:
         """CPU seconds (user + system, the recipe and its worker processes) of all its runs so far;
         ``None`` for a cell whose runs predate this record."""
-        return self._record().get("cpu_seconds")
+        return (self._record() or self.kept()).get("cpu_seconds")
 
     def success_rates(self) -> dict[int, float]:
         """Success rate per evaluated update; a resumed run may re-log an update, the last entry wins."""
         path = self.run_dir / "metrics" / "scalars" / "eval" / "success_rate.csv"
         if not path.is_file():
-            return {}
+            return {int(step): rate for step, rate in self.kept().get("success_rates", {}).items()}
         with open(path) as handle:
             return {int(step): float(rate) for step, rate in csv.reader(handle)}
 
@@ -156,10 +175,11 @@ class Cell:
 Ablations = dict[str, dict[str, list[Cell]]]
 
 
-def make_cells(settings: Settings, root: Path) -> tuple[list[Cell], Ablations]:
+def make_cells(settings: Settings, root: Path, results: Path | None = None) -> tuple[list[Cell], Ablations]:
     """The grid's cells under ``root`` and, per ablation task and row, that row's cells (one per seed).
 
-    Grid cells are ``<task>-<method>-seed<seed>``, ablation cells ``ablation/<task>-<row>-seed<seed>``.
+    Grid cells are ``<task>-<method>-seed<seed>``, ablation cells ``ablation/<task>-<row>-seed<seed>``;
+    with ``results``, each cell keeps its result there as ``<name>.json`` once it finishes.
 
     Examples:
         >>> settings = Settings(("lift",), ("dp3", "dp4"), (0, 1), num_demos=2, updates={"lift": 4, "door": 6},
@@ -193,7 +213,8 @@ def make_cells(settings: Settings, root: Path) -> tuple[list[Cell], Ablations]:
             *settings.extra,
             *row,
         ]
-        return Cell(task, method, seed, root / name, settings.updates[task], overrides)
+        result = results / f"{name}.json" if results else None
+        return Cell(task, method, seed, root / name, settings.updates[task], overrides, result)
 
     grid = [
         cell(task, method, seed, f"{task}-{method}-seed{seed}", [])
@@ -266,7 +287,26 @@ def run_cell(cell: Cell) -> float:
         raise RuntimeError(
             f"{cell.run_dir.name}: the recipe ended before {cell.updates} updates ({cell.summary}); see {log_path}"
         )
+    if cell.result is not None:
+        keep_result(cell, record)
     return seconds
+
+
+def keep_result(cell: Cell, record: dict) -> None:
+    """Writes the finished ``cell``'s result file: all a report reads of it, and the commit it ran at."""
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    kept = {
+        "budget": cell.budget,
+        "updates": cell.updates,
+        "success_rates": cell.success_rates(),
+        "wall_seconds": record.get("wall_seconds", 0.0),
+        "cpu_seconds": record.get("cpu_seconds"),
+        "commit": commit or "unknown",
+    }
+    cell.result.parent.mkdir(parents=True, exist_ok=True)
+    temporary = cell.result.with_suffix(".tmp")
+    temporary.write_text(json.dumps(kept, indent=1) + "\n")
+    temporary.replace(cell.result)  # a grid killed mid-write leaves no half a result
 
 
 def recipe_config(cell: Cell):
@@ -293,6 +333,9 @@ def run_cells(cells: list[Cell], root: Path, args: argparse.Namespace, tag: str)
     on them. A failed cell is reported at once and the others go on; the report then lists it as not
     finished.
     """
+    for cell in cells:  # finished before results were kept, or killed between the two writes
+        if cell.result is not None and cell.finished and not cell.kept():
+            keep_result(cell, cell._record())
     unfinished = [c for c in cells if not c.finished]
     todo = select_cells(unfinished, args.cells, root)
     print(
@@ -346,13 +389,19 @@ def grid_arguments(description: str, default_root: str, default_out: str) -> arg
     return parser
 
 
-def report_paths(args: argparse.Namespace, default_root: str, default_out: str) -> tuple[Path, Path, Path]:
-    """The run folder, the report and its plot: ``--root``/``--out`` or the defaults (``--smoke``: a temp folder)."""
+def report_paths(args: argparse.Namespace, default_root: str, default_out: str) -> tuple[Path, Path, Path, Path]:
+    """The run folder, the report, its plot and the kept results: ``--root``/``--out`` or the defaults.
+
+    The default run folder ``runs/<grid>`` keeps its results in ``benchmarks/results/<grid>``, to be
+    committed; any other (``--root``, or ``--smoke``'s temp folder) keeps them in ``<root>/results``.
+    """
     smoke_prefix = f"dp4rl-{Path(default_root).name}-smoke-"
     root = args.root or (Path(tempfile.mkdtemp(prefix=smoke_prefix)) if args.smoke else REPO / default_root)
     out = args.out or (root / Path(default_out).name if args.smoke else REPO / default_out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    return root, out, out.with_name(out.stem + "_success.png")
+    default = root.resolve() == (REPO / default_root).resolve()
+    results = REPO / "benchmarks" / "results" / Path(default_root).name if default else root / "results"
+    return root, out, out.with_name(out.stem + "_success.png"), results
 
 
 def conclude(out: Path, plot: Path | None, failed: list[str], tag: str) -> None:
