@@ -14,6 +14,7 @@ from torch import nn
 from dp4rl.checks import check_tensor
 from dp4rl.geometry import VOXEL_CHANNELS, VOXEL_INDEX_CHANNELS
 from dp4rl.keys import AGENT_POS, FEATURE_VOLUME, GLOBAL_FEAT, VOXEL_GRID
+from dp4rl.modules.encoders.group_norm import GroupNormReLU
 from dp4rl.modules.encoders.pooling import max_pool
 
 __all__ = ["GlobalVoxelEncoder"]
@@ -22,10 +23,11 @@ _NORMS = ("group", "batch")
 _FRAMES = ("all", "last")
 
 
-def _norm(kind: str, channels: int, group_channels: int) -> nn.Module:
+def _norm_relu(kind: str, channels: int, group_channels: int) -> list[nn.Module]:
+    # One GroupNormReLU keeps a group-norm block's state dict keys those of (conv, GroupNorm, ReLU).
     if kind == "group":
-        return nn.GroupNorm(max(1, channels // group_channels), channels)
-    return nn.BatchNorm3d(channels)
+        return [GroupNormReLU(max(1, channels // group_channels), channels)]
+    return [nn.BatchNorm3d(channels), nn.ReLU(inplace=True)]
 
 
 def _same_in_every_grid(channels: torch.Tensor) -> bool:
@@ -111,8 +113,7 @@ def _conv_block(
 ) -> nn.Sequential:
     return nn.Sequential(
         _Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
-        _norm(norm, out_channels, group_channels),
-        nn.ReLU(inplace=True),
+        *_norm_relu(norm, out_channels, group_channels),
     )
 
 
@@ -120,8 +121,7 @@ def _up_block(in_channels: int, out_channels: int, norm: str, group_channels: in
     # output_padding=1 makes a stride-2 transposed conv exactly double the size: (V/2) -> V.
     return nn.Sequential(
         nn.ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False),
-        _norm(norm, out_channels, group_channels),
-        nn.ReLU(inplace=True),
+        *_norm_relu(norm, out_channels, group_channels),
     )
 
 
