@@ -179,6 +179,23 @@ def test_same_seed_same_rollout(assembly):
     assert not torch.equal(assembly.reset()[DEPTH], first[0][DEPTH])  # another placement
 
 
+def test_info_holds_metaworld_progress_of_the_last_step():
+    env = MetaWorldEnv("stick-push-v3", image_size=32, seed=0)
+    env.set_seed(7)
+    assert env.reset() is not None and env.info == {}  # a reset clears it
+    infos = []
+    rollout = env.rollout(200, make_expert("stick-push-v3", env), callback=lambda e, _: infos.append(dict(e.info)))
+    # TorchRL calls back after every step but the one that ends the episode, whose info the env keeps.
+    assert len(infos) == rollout.shape[0] - 1
+    infos.append(dict(env.info))
+    env.close()
+    assert {"success", "near_object", "grasp_success", "obj_to_target"} <= set(infos[-1])
+    # Every step's success flag is MetaWorld's own; the expert grasps the stick and pushes the container in.
+    assert [bool(i["success"]) for i in infos] == rollout[NEXT, SUCCESS].flatten().tolist() and infos[-1]["success"]
+    assert any(i["near_object"] for i in infos) and infos[-1]["grasp_success"]
+    assert infos[-1]["obj_to_target"] <= 0.12 < infos[0]["obj_to_target"]
+
+
 def test_depth_survives_other_envs_and_gc(assembly):
     """Creating and garbage-collecting other envs (other GL contexts) leaves this env's frames intact."""
     assembly.set_seed(3)
@@ -265,3 +282,12 @@ def test_one_update_recipe_run(task, demo_root, tmp_path):
     assert f"[dp4rl] {TASKS[task]} dp4 (tiny): final success" in result.stdout + result.stderr
     assert (run_dir / "checkpoints" / "last.pt").is_file()
     assert DemoDataset(demo_root / task).config["task"] == TASKS[task]
+    if task == "mw_stick_push":  # benchmarks/metaworld_failures.py on the run: one failed 12-step episode
+        script = Path(__file__).resolve().parents[1] / "benchmarks" / "metaworld_failures.py"
+        diagnosis = subprocess.run(
+            [sys.executable, str(script), str(run_dir), "--episodes", "1"], capture_output=True, text=True,
+            timeout=600, env=env,
+        )  # fmt: skip
+        assert diagnosis.returncode == 0, diagnosis.stderr[-4000:]
+        assert "| 200000 | False   | 12    |" in diagnosis.stdout and "success 0 of 1" in diagnosis.stdout
+        assert (run_dir / "failures_last_seed200000.png").stat().st_size > 0

@@ -156,6 +156,11 @@ class MetaWorldEnv(CameraEnv):
         ``intrinsics`` float32 ``[3, 3]``, ``cam_to_world`` float32 ``[4, 4]`` (OpenCV axes),
         ``agent_pos`` float32 ``[9]`` (see :data:`METAWORLD_AGENT_POS_LAYOUT`), ``success`` bool ``[1]``.
 
+    Attributes:
+        info (dict): MetaWorld's ``info`` of the last step (empty after a reset): its success and the
+            task's stages, e.g. ``near_object``, ``grasp_success``, ``obj_to_target`` (metres), which say
+            where an unsuccessful episode stopped (``benchmarks/metaworld_failures.py`` reads them).
+
     Examples:
         >>> import pytest
         >>> _ = pytest.importorskip("metaworld")  # the optional extra: this example skips without it
@@ -222,6 +227,7 @@ class MetaWorldEnv(CameraEnv):
         )
         self._make_specs(self._env.action_space.low, self._env.action_space.high)
         self._state = None
+        self.info: dict = {}
         self.set_seed(seed)
 
     @property
@@ -253,13 +259,14 @@ class MetaWorldEnv(CameraEnv):
 
     def _start_episode(self) -> bool:
         self._state, _ = self._env.reset()
+        self.info = {}
         # MetaWorld evaluates success only on steps; no task starts solved.
         return False
 
     def _advance(self, action: torch.Tensor) -> tuple[float, bool]:
         # MetaWorld runs mj_forward after its physics steps: the frame and agent_pos are of one state.
-        self._state, reward, _, _, info = self._env.step(action.numpy().astype(np.float32))
-        return float(reward), bool(info["success"])
+        self._state, reward, _, _, self.info = self._env.step(action.numpy().astype(np.float32))
+        return float(reward), bool(self.info["success"])
 
     def _agent_pos(self) -> np.ndarray:
         env = self._env
