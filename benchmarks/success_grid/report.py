@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import statistics
-import subprocess
 from collections import Counter
 from pathlib import Path
 
-from success_grid.runner import REPO, Cell, Settings, recipe_config
+from success_grid.runner import REPO, Cell, Settings, git, recipe_config
 from success_grid.stats import binomial_error, top5_of_finished
 
 #: The columns of a per-method (or per-row) success table, after its label column.
@@ -53,10 +52,6 @@ def duration(seconds: float) -> str:
 
 def git_commit(outputs: list[Path]) -> str:
     """HEAD, and whether the tree differs from it (besides ``outputs``, which the report rewrites itself)."""
-
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
-
     commit = git("rev-parse", "HEAD") or "unknown"
     # A pathspec outside the repository is an error to git: only the outputs inside it are excluded.
     excluded = [f":(exclude){path.resolve()}" for path in outputs if path.resolve().is_relative_to(REPO)]

@@ -292,16 +292,20 @@ def run_cell(cell: Cell) -> float:
     return seconds
 
 
+def git(*args: str) -> str:
+    """``git <args>``'s output in the repository (empty outside a git checkout)."""
+    return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
+
+
 def keep_result(cell: Cell, record: dict) -> None:
     """Writes the finished ``cell``'s result file: all a report reads of it, and the commit it ran at."""
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
     kept = {
         "budget": cell.budget,
         "updates": cell.updates,
         "success_rates": cell.success_rates(),
         "wall_seconds": record.get("wall_seconds", 0.0),
         "cpu_seconds": record.get("cpu_seconds"),
-        "commit": commit or "unknown",
+        "commit": git("rev-parse", "HEAD") or "unknown",
     }
     cell.result.parent.mkdir(parents=True, exist_ok=True)
     temporary = cell.result.with_suffix(".tmp")
