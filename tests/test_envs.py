@@ -225,5 +225,5 @@ def test_memory_stays_flat_over_200_resets():
     growth = float(probe.stdout.split()[-1])
     # A leaked model and its render context are ~10 MB each (meshes and textures): 200 would be ~2 GB.
     # Without a leak the resident size still moves with the allocator's and the driver's pools: -27 to
-    # +22 MB over these resets in fresh processes on one machine. 100 MB catches 0.5 MB leaked a reset.
+    # +27 MB over these resets in fresh processes on one machine. 100 MB catches 0.5 MB leaked a reset.
     assert growth < 100, f"resident memory grew {growth:.1f} MB over 200 resets"
