@@ -60,7 +60,7 @@ class Episode:
         return STAGES[2] if self.grasped else STAGES[1] if self.near else STAGES[0]
 
 
-def run_episode(env, policy: Policy, seed: int, max_steps: int) -> Episode:
+def run_episode(env, policy: Policy, actor, seed: int, max_steps: int) -> Episode:
     """Episode ``seed`` of the recipe's evaluation, with MetaWorld's info read after every step."""
     task_env = env.base_env
     infos = []
@@ -69,7 +69,7 @@ def run_episode(env, policy: Policy, seed: int, max_steps: int) -> Episode:
     try:
         with torch.inference_mode():
             rollout = env.rollout(
-                max_steps, policy.env_actor(), break_when_any_done=True,
+                max_steps, actor, break_when_any_done=True,
                 callback=lambda *_: infos.append(dict(task_env.info)),
             )  # fmt: skip
     finally:
@@ -109,9 +109,10 @@ def main() -> None:
     env = make_eval_env(cfg, policy, torch.device("cpu"))
     if not isinstance(env.base_env, MetaWorldEnv):
         sys.exit(f"{args.run_dir}: a {cfg.task.env_name} run; this reads MetaWorld's info, MetaWorld tasks only")
+    actor = policy.env_actor()
     episodes = []
     for seed in range(args.seed, args.seed + args.episodes):
-        episodes.append(run_episode(env, policy, seed, cfg.eval.max_steps))
+        episodes.append(run_episode(env, policy, actor, seed, cfg.eval.max_steps))
     env.close()
 
     print(f"{cfg.task.env_name}, {policy.spec.encoder}, {checkpoint}: episodes {args.seed}..{seed}\n")

@@ -20,10 +20,11 @@ _MIN_VALUES = 2**16
 class GroupNormReLU(nn.GroupNorm):
     """``relu(GroupNorm(x))``: an ``nn.GroupNorm`` (same arguments, parameters and state dict) with its ReLU.
 
-    On a CPU, a channels-last float32/float64 5D input of at least 65536 values (``[N, C, X, Y, Z]``, the
-    layout ``GlobalVoxelEncoder`` runs in; its training batches at 16^3 and 8^3) goes through compiled kernels that fuse the two, forward and
-    backward (:mod:`~dp4rl.modules.encoders.numba_group_norm`); anything else (other devices, layouts,
-    dtypes, autocast) through ``F.group_norm`` and ``F.relu``. Both compute the same function.
+    On a CPU, a channels-last float32/float64 5D input of at least 65536 values (``[N, C, X, Y, Z]``,
+    the layout ``GlobalVoxelEncoder`` runs in; its training batches at 16^3 and 8^3) goes through
+    compiled kernels that fuse the two, forward and backward
+    (:mod:`~dp4rl.modules.encoders.numba_group_norm`); anything else (other devices, layouts, dtypes,
+    autocast) through ``F.group_norm`` and ``F.relu``. Both compute the same function.
 
     Examples:
         >>> layer = GroupNormReLU(2, 8)
