@@ -17,7 +17,8 @@ CPU time and median wall time over ``--repeats`` rounds, with the load average.
   update, plus two backward calls; their sum is printed next to the whole update.
 - The chunk latency at batch 1 with DDIM 10 (encoder + actor, in inference mode as the recipe's
   evaluation runs them; the world model is not part of the policy). Targets: DP3 <= 25 ms, DP4 <= DP3
-  + 3 ms.
+  + 3 ms. Also DP3's chunk with each UNet convolution its own call, as sampling ran before its
+  convolutions became one matrix product each (``_SamplingMatrix``).
 - The control step from a raw RGB-D observation of the eval env (``make_eval_env``): its observation
   transforms (depth -> points, crop, FPS, voxels, frame history), then encoder + DDIM chunk at batch
   1, as at a re-planning step; with the robosuite step itself (physics and rendering) for scale.
@@ -29,6 +30,7 @@ Run: ``OMP_NUM_THREADS=1 python benchmarks/train_step.py [--preset cpu] [key=val
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import sys
 import tempfile
@@ -57,6 +59,7 @@ from dp4_recipe_utils import (  # noqa: E402
 )
 
 from dp4rl import keys  # noqa: E402
+from dp4rl.modules.diffusion import unet  # noqa: E402
 from dp4rl.modules.encoders import GlobalVoxelEncoder  # noqa: E402
 
 
@@ -80,6 +83,8 @@ class Method:
 #: that shows what they save.
 BEFORE = ("preset.encoder.voxel_frames=all", "preset.world_model.max_frames=4")
 BEFORE_LABEL = "every frame's volume, 4 rendered frames"
+#: The DP3 chunk as sampling ran it before its convolutions became matrix products (``_SamplingMatrix``).
+BEFORE_MATRICES = "dp3, action chunk, B=1, DDIM 10, each convolution its own call"
 
 
 def build(encoder: str, overrides: list[str]) -> Method:
@@ -157,14 +162,28 @@ def update_in_parts(
         optimizer_step(method)
 
 
-def chunk_fn(method: Method):
-    """One action chunk at batch 1: encoder + DDIM actor on a sampled window's observations."""
+def chunk_fn(method: Method, sampling_matrices: bool = True):
+    """One action chunk at batch 1: encoder + DDIM actor on a sampled window's observations.
+
+    With ``sampling_matrices=False``, on a copy of the actor whose convolutions each run as their own
+    call (the UNet's sampling before ``_SamplingMatrix``): the copy decides its path at its first
+    call, made here with the matrix size limit at 0, and keeps that decision.
+    """
     observation = method.buffer.sample()[:1].select(*method.policy.encoder.in_keys)
-    method.policy.actor.generator = torch.Generator().manual_seed(0)
+    encoder, actor = method.policy.encoder, method.policy.actor
+    if not sampling_matrices:
+        actor, limit = copy.deepcopy(actor), unet._SAMPLING_MATRIX_MAX_ENTRIES
+        unet._SAMPLING_MATRIX_MAX_ENTRIES = 0
+        try:
+            with torch.inference_mode():
+                actor(encoder(observation.copy()))
+        finally:
+            unet._SAMPLING_MATRIX_MAX_ENTRIES = limit
+    actor.generator = torch.Generator().manual_seed(0)
 
     def act() -> None:
         with torch.inference_mode():  # as the recipe's evaluation runs the policy
-            method.policy.actor(method.policy.encoder(observation.copy()))
+            actor(encoder(observation.copy()))
 
     return act
 
@@ -258,12 +277,16 @@ def main() -> None:
     print(f"\n{load_average()}\n")
 
     set_phase(dp4, True, "auto")  # the policy as trained by default: float32 voxel UNet
-    chunks = time_interleaved({"dp3": chunk_fn(dp3), "dp4": chunk_fn(dp4)}, repeats=args.repeats)
+    chunks = time_interleaved(
+        {"dp3": chunk_fn(dp3), "dp4": chunk_fn(dp4), BEFORE_MATRICES: chunk_fn(dp3, sampling_matrices=False)},
+        repeats=args.repeats,
+    )
     controls = {m.name: control_fns(m) for m in (dp3, dp4)}
     steps = time_interleaved(
         {f"{name}: {part}": fn for name, fns in controls.items() for part, fn in fns.items()}, repeats=args.repeats
     )
-    rows = [(name, "action chunk, B=1, DDIM 10", ms_cells(t)) for name, t in chunks.items()]
+    rows = [(*name.split(", ", 1), ms_cells(t)) if name == BEFORE_MATRICES else
+            (name, "action chunk, B=1, DDIM 10", ms_cells(t)) for name, t in chunks.items()]
     rows += [(*name.split(": "), ms_cells(t)) for name, t in steps.items()]
     print("Inference at batch 1, ms (CPU / wall)\n")
     print_table(("policy", "what", "ms"), sorted(rows, key=lambda row: row[0]))

@@ -20,7 +20,8 @@ from dp4rl.modules.diffusion import (
     make_env_policy,
     make_env_transform,
 )
-from dp4rl.modules.diffusion.unet import _SameConv1d
+from dp4rl.modules.diffusion import unet as unet_module
+from dp4rl.modules.diffusion.unet import _Conv1d, _ConvTranspose1d, _SameConv1d, _SamplingMatrix
 from dp4rl.modules.encoders import make_observation_encoder
 from dp4rl.objectives import ActionDiffusionLoss
 
@@ -129,7 +130,71 @@ def test_precomputed_step_films_equal_the_per_step_ones():
 
 
 
-def test_sampling_keeps_each_convs_taps_only_while_the_weights_are_unchanged():
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("length", [1, 2, 4, 7])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: _SameConv1d(6, 5, kernel_size=5),
+        lambda: _Conv1d(6, 5, 1),
+        lambda: _Conv1d(6, 6, 3, stride=2, padding=1),
+        lambda: _ConvTranspose1d(6, 6, 4, stride=2, padding=1),
+    ],
+    ids=["same-conv", "1x1", "downsample", "upsample"],
+)
+def test_sampling_as_one_matrix_product_equals_each_convolution(make, length, batch):
+    conv = make().double()
+    x = torch.randn(batch, 6, length, dtype=torch.float64)
+    reference = conv(x)  # under autograd: the convolution itself
+    with torch.no_grad():
+        sampled = conv(x)
+    assert conv._matrix[2] is not None  # the matrix product ran
+    torch.testing.assert_close(sampled, reference, rtol=0, atol=1e-12)
+
+
+def test_a_sampling_matrix_above_the_size_limit_leaves_the_convolution_to_itself(monkeypatch):
+    monkeypatch.setattr(unet_module, "_SAMPLING_MATRIX_MAX_ENTRIES", 6 * 4 * 5 * 4 - 1)
+    conv = _SameConv1d(6, 5, kernel_size=5).double()
+    x = torch.randn(2, 6, 4, dtype=torch.float64)
+    with torch.no_grad():
+        sampled = conv(x)
+    assert conv._matrix[2] is None and conv._kept is not None  # conv1d on the kept taps instead
+    torch.testing.assert_close(sampled, conv(x), rtol=0, atol=1e-12)
+
+
+def test_sampling_keeps_each_convs_matrix_only_while_the_weights_are_unchanged():
+    unet = _unet()
+    sample, cond = torch.randn(2, 4, 3), torch.randn(2, 8)
+    convs = [m for m in unet.modules() if isinstance(m, _SamplingMatrix)]
+    assert len(convs) == 35  # 25 block convolutions, 6 residual and final 1x1, 2 down-, 2 upsamplings
+    with torch.no_grad():
+        first = unet.conditioned_on(cond)(sample, 5)
+        kept = [conv._matrix[2] for conv in convs]
+        assert all(matrix is not None for matrix in kept)
+        again = unet.conditioned_on(cond)(sample, 5)  # a new loop, the same weights: no new matrix
+        assert all(conv._matrix[2] is matrix for conv, matrix in zip(convs, kept, strict=True))
+        for i, conv in enumerate(convs):  # in-place updates, as an optimizer step or an EMA makes
+            (conv.weight if i % 2 else conv.bias).mul_(2.0)
+        updated = unet.conditioned_on(cond)(sample, 5)
+        assert all(conv._matrix[2] is not matrix for conv, matrix in zip(convs, kept, strict=True))
+        kept = [conv._matrix[2] for conv in convs]
+        for i, conv in enumerate(convs):  # new storage (as a device or dtype move makes), its version back at 0
+            conv.weight.data = conv.weight.data.clone() * (0.5 if i % 2 else 1.0)
+            conv.bias.data = conv.bias.data.clone() * (1.0 if i % 2 else 0.5)
+        restored = unet.conditioned_on(cond)(sample, 5)
+        assert all(conv._matrix[2] is not matrix for conv, matrix in zip(convs, kept, strict=True))
+    assert torch.equal(first, again)
+    assert not torch.allclose(updated, first)
+    torch.testing.assert_close(restored, first)
+    # Under autograd nothing is kept: training runs the convolutions themselves.
+    for conv in convs:
+        conv._matrix = None
+    unet(sample, 5, cond).sum().backward()
+    assert all(conv._matrix is None for conv in convs)
+
+
+def test_sampling_keeps_each_convs_taps_only_while_the_weights_are_unchanged(monkeypatch):
+    monkeypatch.setattr(unet_module, "_SAMPLING_MATRIX_MAX_ENTRIES", 0)  # the path of large widths
     unet = _unet()
     sample, cond = torch.randn(2, 4, 3), torch.randn(2, 8)
     convs = [m for m in unet.modules() if isinstance(m, _SameConv1d)]

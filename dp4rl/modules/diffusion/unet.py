@@ -29,7 +29,77 @@ def _step_embedding(timesteps: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
 
-class _SameConv1d(nn.Module):
+#: The largest matrix (entries) a convolution becomes while sampling: 1 MB in float32. Every convolution
+#: of the cpu preset's UNet at the paper's horizon fits; the paper's widths mostly do not, and there
+#: ``conv1d``, whose weights are several times fewer bytes than the matrix, stays faster.
+_SAMPLING_MATRIX_MAX_ENTRIES = 2**18
+
+
+class _SamplingMatrix:
+    """For the UNet's 1D convolutions: without autograd, the convolution as one matrix product.
+
+    At the horizons a policy samples (4, 2 and 1 at the paper's sizes) a convolution of ``[B, C, L]``
+    is a small linear map from ``C * L`` inputs to ``O * L_out`` outputs. On a CPU at batch 1 a
+    ``conv1d`` call spends ~40 us of fixed work on a few thousand multiply-adds, and a DDIM chunk makes
+    ~330 of them (most of its time); one matrix product over the flattened input costs a few us. The
+    matrix is the convolution applied, without bias, to the identity: each entry is the one weight an
+    input value meets at an output (or zero), exactly. It is made at the first call for an input shape
+    and kept until the weights change (the key is their storage and version: an optimizer step, an
+    EMA update or ``load_state_dict`` bumps the version); a convolution whose matrix would exceed
+    ``_SAMPLING_MATRIX_MAX_ENTRIES`` keeps its own path. With autograd, nothing changes.
+    """
+
+    _matrix: tuple | None = None
+
+    def _as_matrix_product(
+        self, x: torch.Tensor, linear_map: Callable[[torch.Tensor], torch.Tensor]
+    ) -> torch.Tensor | None:
+        """``linear_map(x) + bias`` as one matrix product, or ``None`` where that path does not apply."""
+        if torch.is_grad_enabled() or x.dim() != 3:
+            return None
+        weight, bias = self.weight, self.bias
+        key = (x.shape[1:], x.dtype, x.device, weight.data_ptr(), weight._version,
+               None if bias is None else (bias.data_ptr(), bias._version))
+        if self._matrix is None or self._matrix[0] != key:
+            out_shape = linear_map(x[:0]).shape[1:]
+            matrix = flat_bias = None
+            if out_shape.numel() * x.shape[1:].numel() <= _SAMPLING_MATRIX_MAX_ENTRIES:
+                basis = torch.eye(x.shape[1:].numel(), dtype=x.dtype, device=x.device).view(-1, *x.shape[1:])
+                matrix = linear_map(basis).flatten(1)  # [C * L, O * L_out]
+                flat_bias = None if bias is None else bias.detach().repeat_interleave(out_shape[1])
+            # The aliases hold the weights' storage, so that a replaced weight cannot reuse its address.
+            aliases = (weight.detach(), None if bias is None else bias.detach())
+            self._matrix = (key, aliases, matrix, flat_bias, out_shape)
+        _, _, matrix, flat_bias, out_shape = self._matrix
+        if matrix is None:
+            return None
+        flat = x.flatten(1)
+        out = flat @ matrix if flat_bias is None else torch.addmm(flat_bias, flat, matrix)
+        return out.view(x.shape[0], *out_shape)
+
+
+class _Conv1d(_SamplingMatrix, nn.Conv1d):
+    """``nn.Conv1d`` (same parameters and state dict) that samples through :class:`_SamplingMatrix`."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = self._as_matrix_product(x, lambda basis: self._conv_forward(basis, self.weight, None))
+        return super().forward(x) if out is None else out
+
+
+class _ConvTranspose1d(_SamplingMatrix, nn.ConvTranspose1d):
+    """``nn.ConvTranspose1d`` (same parameters and state dict) that samples through :class:`_SamplingMatrix`."""
+
+    def _transposed(self, x: torch.Tensor) -> torch.Tensor:
+        return nn.functional.conv_transpose1d(
+            x, self.weight, None, self.stride, self.padding, self.output_padding, self.groups, self.dilation
+        )
+
+    def forward(self, x: torch.Tensor, output_size: list[int] | None = None) -> torch.Tensor:
+        out = None if output_size is not None else self._as_matrix_product(x, self._transposed)
+        return super().forward(x, output_size) if out is None else out
+
+
+class _SameConv1d(_SamplingMatrix, nn.Module):
     """``Conv1d(padding=kernel_size // 2)`` that skips the taps which can only ever see the zero padding.
 
     On a short horizon most of a wide kernel reads padding: at length 1 only the centre tap of a
@@ -39,10 +109,10 @@ class _SameConv1d(nn.Module):
     inference (bound by reading weights) only reads those. Initialized like ``nn.Conv1d``.
 
     The used taps, ``[out, in, taps]``, are not contiguous in that layout and the convolution would
-    copy them at every call. Without autograd (sampling) the copy is kept until the weight changes:
+    copy them at every call. Sampling runs the convolution as :class:`_SamplingMatrix`'s matrix
+    product; where that matrix would be too large, it keeps the copy until the weight changes instead:
     a DDIM chunk calls every convolution ten times and an evaluation's chunks all read the same
-    weights (the copies were a fifth of a batch-1 chunk made per call, and most of the weights' bytes
-    made once per chunk). With autograd the copy is part of the graph and is made at every call.
+    weights. With autograd the copy is part of the graph and is made at every call.
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int) -> None:
@@ -54,22 +124,29 @@ class _SameConv1d(nn.Module):
         self.bias = nn.Parameter(torch.empty(out_channels).uniform_(-bound, bound))
         self._kept: tuple[torch.Tensor, tuple[int, int, int], torch.Tensor] | None = None
 
+    def _taps(self, reach: int) -> torch.Tensor:
+        half = self.weight.shape[0] // 2
+        return self.weight[half - reach : half + reach + 1].permute(1, 2, 0).contiguous()
+
     def _used_taps(self, reach: int) -> torch.Tensor:
-        weight = self.weight
-        half = weight.shape[0] // 2
         if torch.is_grad_enabled():
-            return weight[half - reach : half + reach + 1].permute(1, 2, 0).contiguous()
+            return self._taps(reach)
         # The kept alias holds the weight's storage, so a replaced weight (a dtype or device move, a new
         # Parameter) cannot reuse its address; the version catches in-place updates (optimizer, EMA,
         # load_state_dict).
+        weight = self.weight
         key = (weight.data_ptr(), weight._version, reach)
         if self._kept is None or self._kept[1] != key:
-            taps = weight[half - reach : half + reach + 1].permute(1, 2, 0).contiguous()
-            self._kept = (weight.detach(), key, taps)
+            self._kept = (weight.detach(), key, self._taps(reach))
         return self._kept[2]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         reach = min(self.weight.shape[0] // 2, x.shape[-1] - 1)
+        out = self._as_matrix_product(
+            x, lambda basis: nn.functional.conv1d(basis, self._taps(reach), None, padding=reach)
+        )
+        if out is not None:
+            return out
         weight = self._used_taps(reach)
         if not (torch.is_grad_enabled() and x.device.type == "cpu"):
             return nn.functional.conv1d(x, weight, self.bias, padding=reach)
@@ -103,7 +180,7 @@ class _FiLMResidualBlock(nn.Module):
         self.conv_in = _ConvNormMish(in_channels, out_channels, kernel_size, n_groups)
         self.conv_out = _ConvNormMish(out_channels, out_channels, kernel_size, n_groups)
         self.residual = (
-            nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+            _Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
         )
 
     def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
@@ -191,7 +268,7 @@ class ConditionalUnet1D(nn.Module):
 
         levels = list(zip((action_dim, *down_dims[:-1]), down_dims, strict=True))
         self.down_blocks = nn.ModuleList(nn.ModuleList([block(i, o), block(o, o)]) for i, o in levels)
-        self.downsamples = nn.ModuleList(nn.Conv1d(d, d, 3, stride=2, padding=1) for d in down_dims[:-1])
+        self.downsamples = nn.ModuleList(_Conv1d(d, d, 3, stride=2, padding=1) for d in down_dims[:-1])
         self.mid_blocks = nn.ModuleList(
             [block(down_dims[-1], down_dims[-1]), block(down_dims[-1], down_dims[-1])]
         )
@@ -200,11 +277,11 @@ class ConditionalUnet1D(nn.Module):
             nn.ModuleList([block(2 * o, i), block(i, i)]) for i, o in reversed(levels[1:])
         )
         self.upsamples = nn.ModuleList(
-            nn.ConvTranspose1d(i, i, 4, stride=2, padding=1) for i, _ in reversed(levels[1:])
+            _ConvTranspose1d(i, i, 4, stride=2, padding=1) for i, _ in reversed(levels[1:])
         )
         self.final = nn.Sequential(
             _ConvNormMish(down_dims[0], down_dims[0], kernel_size, n_groups),
-            nn.Conv1d(down_dims[0], action_dim, 1),
+            _Conv1d(down_dims[0], action_dim, 1),
         )
 
         self.step_encoder = nn.Sequential(
