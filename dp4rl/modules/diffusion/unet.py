@@ -30,8 +30,8 @@ def _step_embedding(timesteps: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 #: The largest matrix (entries) a convolution becomes while sampling: 1 MB in float32. Every convolution
-#: of the cpu preset's UNet at the paper's horizon fits; the paper's widths mostly do not, and there
-#: ``conv1d``, whose weights are several times fewer bytes than the matrix, stays faster.
+#: of the cpu preset's UNet at the paper's horizon fits; the paper's widths do not, where a batch-1 step
+#: is bound by reading weights and the matrix, at length 4, holds ~3x the bytes of the taps conv1d reads.
 _SAMPLING_MATRIX_MAX_ENTRIES = 2**18
 
 
@@ -41,7 +41,7 @@ class _SamplingMatrix:
     At the horizons a policy samples (4, 2 and 1 at the paper's sizes) a convolution of ``[B, C, L]``
     is a small linear map from ``C * L`` inputs to ``O * L_out`` outputs. On a CPU at batch 1 a
     ``conv1d`` call spends ~40 us of fixed work on a few thousand multiply-adds, and a DDIM chunk makes
-    ~330 of them (most of its time); one matrix product over the flattened input costs a few us. The
+    ~330 of them (a third of its time); one matrix product over the flattened input costs a few us. The
     matrix is the convolution applied, without bias, to the identity: each entry is the one weight an
     input value meets at an output (or zero), exactly. It is made at the first call for an input shape
     and kept until the weights change (the key is their storage and version: an optimizer step, an
