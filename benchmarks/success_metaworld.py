@@ -159,7 +159,11 @@ def published_gap(settings: Settings, grid: list[Cell]) -> list[str]:
         elif rising:
             reading = "below, and the curve still rises: the smaller budget is the likely gap"
         else:
-            reading = "below, and the curve's end does not rise beyond its error: the budget is not shown to be the gap"
+            reading = (
+                "below, and the curve's end does not rise beyond its error: the budget is not shown to be the "
+                "gap (where its failed episodes stop: `benchmarks/metaworld_failures.py <run_dir>`, read for "
+                "stick-push's seed-0 cell in [data.md](data.md#metaworld-metaworldenv-and-metaworlds-scripted-policies))"
+            )
         lines.append(
             f"- {task}: our DP3 {ours:.1f} vs published {published.mean:.0f} ({delta:+.1f} points; "
             f"{len(cells)} seed(s)): {reading}; curve {curve}"
