@@ -170,7 +170,8 @@ def plot_curves(
         axis.set(title=task, xlabel="updates", ylabel="success (%)", ylim=(-5, 105))
         axis.grid(alpha=0.3)
         if axis.has_data():
-            axis.legend(fontsize=8, loc="upper left")
+            # Where the curves are not: a task solved from the first evaluation has them along the top.
+            axis.legend(fontsize=8, loc="best")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
