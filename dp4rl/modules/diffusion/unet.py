@@ -35,6 +35,16 @@ def _step_embedding(timesteps: torch.Tensor, dim: int) -> torch.Tensor:
 _SAMPLING_MATRIX_MAX_ENTRIES = 2**18
 
 
+def _storage_key(tensor: torch.Tensor | None) -> tuple[int, int] | None:
+    """What a copy made from ``tensor`` without autograd is kept by: its storage and its version.
+
+    The version catches in-place updates (an optimizer step, an EMA update, ``load_state_dict``); the
+    storage a replaced tensor (a dtype or device move, a new Parameter), as long as the keeper holds an
+    alias of the old one, so that its address cannot be reused.
+    """
+    return None if tensor is None else (tensor.data_ptr(), tensor._version)
+
+
 class _SamplingMatrix:
     """For the UNet's 1D convolutions: without autograd, the convolution as one matrix product.
 
@@ -44,8 +54,7 @@ class _SamplingMatrix:
     ~330 of them (a third of its time); one matrix product over the flattened input costs a few us. The
     matrix is the convolution applied, without bias, to the identity: each entry is the one weight an
     input value meets at an output (or zero), exactly. It is made at the first call for an input shape
-    and kept until the weights change (the key is their storage and version: an optimizer step, an
-    EMA update or ``load_state_dict`` bumps the version); a convolution whose matrix would exceed
+    and kept until the weights change (:func:`_storage_key`); a convolution whose matrix would exceed
     ``_SAMPLING_MATRIX_MAX_ENTRIES`` keeps its own path. With autograd, nothing changes.
     """
 
@@ -58,8 +67,7 @@ class _SamplingMatrix:
         if torch.is_grad_enabled() or x.dim() != 3:
             return None
         weight, bias = self.weight, self.bias
-        key = (x.shape[1:], x.dtype, x.device, weight.data_ptr(), weight._version,
-               None if bias is None else (bias.data_ptr(), bias._version))
+        key = (x.shape[1:], x.dtype, x.device, _storage_key(weight), _storage_key(bias))
         if self._matrix is None or self._matrix[0] != key:
             out_shape = linear_map(x[:0]).shape[1:]
             matrix = flat_bias = None
@@ -67,8 +75,7 @@ class _SamplingMatrix:
                 basis = torch.eye(x.shape[1:].numel(), dtype=x.dtype, device=x.device).view(-1, *x.shape[1:])
                 matrix = linear_map(basis).flatten(1)  # [C * L, O * L_out]
                 flat_bias = None if bias is None else bias.detach().repeat_interleave(out_shape[1])
-            # The aliases hold the weights' storage, so that a replaced weight cannot reuse its address.
-            aliases = (weight.detach(), None if bias is None else bias.detach())
+            aliases = (weight.detach(), None if bias is None else bias.detach())  # see _storage_key
             self._matrix = (key, aliases, matrix, flat_bias, out_shape)
         _, _, matrix, flat_bias, out_shape = self._matrix
         if matrix is None:
@@ -122,7 +129,7 @@ class _SameConv1d(_SamplingMatrix, nn.Module):
             torch.empty(kernel_size, out_channels, in_channels).uniform_(-bound, bound)
         )
         self.bias = nn.Parameter(torch.empty(out_channels).uniform_(-bound, bound))
-        self._kept: tuple[torch.Tensor, tuple[int, int, int], torch.Tensor] | None = None
+        self._kept: tuple[torch.Tensor, tuple, torch.Tensor] | None = None
 
     def _taps(self, reach: int) -> torch.Tensor:
         half = self.weight.shape[0] // 2
@@ -131,13 +138,9 @@ class _SameConv1d(_SamplingMatrix, nn.Module):
     def _used_taps(self, reach: int) -> torch.Tensor:
         if torch.is_grad_enabled():
             return self._taps(reach)
-        # The kept alias holds the weight's storage, so a replaced weight (a dtype or device move, a new
-        # Parameter) cannot reuse its address; the version catches in-place updates (optimizer, EMA,
-        # load_state_dict).
-        weight = self.weight
-        key = (weight.data_ptr(), weight._version, reach)
+        key = (_storage_key(self.weight), reach)
         if self._kept is None or self._kept[1] != key:
-            self._kept = (weight.detach(), key, self._taps(reach))
+            self._kept = (self.weight.detach(), key, self._taps(reach))  # the alias: see _storage_key
         return self._kept[2]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
