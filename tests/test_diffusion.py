@@ -162,64 +162,57 @@ def test_a_sampling_matrix_above_the_size_limit_leaves_the_convolution_to_itself
     torch.testing.assert_close(sampled, conv(x), rtol=0, atol=1e-12)
 
 
-def test_sampling_keeps_each_convs_matrix_only_while_the_weights_are_unchanged():
+@pytest.mark.parametrize(
+    "cache, kind, count, limit",
+    [
+        # The matrix of every convolution (25 block convolutions, 6 residual and final 1x1, 2 down-, 2
+        # upsamplings), keyed on its weight and bias.
+        ("_matrix", _SamplingMatrix, 35, None),
+        # Above the matrix size limit (the path of large widths): each block convolution's kept taps,
+        # keyed on its weight only.
+        ("_kept", _SameConv1d, 25, 0),
+    ],
+    ids=["matrices", "taps"],
+)
+def test_sampling_keeps_each_convs_copy_only_while_the_weights_are_unchanged(cache, kind, count, limit, monkeypatch):
+    if limit is not None:
+        monkeypatch.setattr(unet_module, "_SAMPLING_MATRIX_MAX_ENTRIES", limit)
     unet = _unet()
     sample, cond = torch.randn(2, 4, 3), torch.randn(2, 8)
-    convs = [m for m in unet.modules() if isinstance(m, _SamplingMatrix)]
-    assert len(convs) == 35  # 25 block convolutions, 6 residual and final 1x1, 2 down-, 2 upsamplings
+    convs = [m for m in unet.modules() if isinstance(m, kind)]
+    assert len(convs) == count
+
+    def changed(i, conv):  # what an in-place update of conv i changes: the matrices also read the bias
+        return conv.bias if cache == "_matrix" and i % 2 == 0 else conv.weight
+
+    def kept_copies():
+        return [getattr(conv, cache)[2] for conv in convs]
+
     with torch.no_grad():
         first = unet.conditioned_on(cond)(sample, 5)
-        kept = [conv._matrix[2] for conv in convs]
-        assert all(matrix is not None for matrix in kept)
-        again = unet.conditioned_on(cond)(sample, 5)  # a new loop, the same weights: no new matrix
-        assert all(conv._matrix[2] is matrix for conv, matrix in zip(convs, kept, strict=True))
+        kept = kept_copies()
+        assert all(copy is not None for copy in kept)
+        again = unet.conditioned_on(cond)(sample, 5)  # a new loop, the same weights: no new copy
+        assert all(now is copy for now, copy in zip(kept_copies(), kept, strict=True))
         for i, conv in enumerate(convs):  # in-place updates, as an optimizer step or an EMA makes
-            (conv.weight if i % 2 else conv.bias).mul_(2.0)
+            changed(i, conv).mul_(2.0)
         updated = unet.conditioned_on(cond)(sample, 5)
-        assert all(conv._matrix[2] is not matrix for conv, matrix in zip(convs, kept, strict=True))
-        kept = [conv._matrix[2] for conv in convs]
+        assert all(now is not copy for now, copy in zip(kept_copies(), kept, strict=True))
+        kept = kept_copies()
         for i, conv in enumerate(convs):  # new storage (as a device or dtype move makes), its version back at 0
-            conv.weight.data = conv.weight.data.clone() * (0.5 if i % 2 else 1.0)
-            conv.bias.data = conv.bias.data.clone() * (1.0 if i % 2 else 0.5)
+            back = changed(i, conv)
+            for tensor in (conv.weight, conv.bias):
+                tensor.data = tensor.data.clone() * (0.5 if tensor is back else 1.0)
         restored = unet.conditioned_on(cond)(sample, 5)
-        assert all(conv._matrix[2] is not matrix for conv, matrix in zip(convs, kept, strict=True))
+        assert all(now is not copy for now, copy in zip(kept_copies(), kept, strict=True))
     assert torch.equal(first, again)
     assert not torch.allclose(updated, first)
     torch.testing.assert_close(restored, first)
     # Under autograd nothing is kept: training runs the convolutions themselves.
     for conv in convs:
-        conv._matrix = None
+        setattr(conv, cache, None)
     unet(sample, 5, cond).sum().backward()
-    assert all(conv._matrix is None for conv in convs)
-
-
-def test_sampling_keeps_each_convs_taps_only_while_the_weights_are_unchanged(monkeypatch):
-    monkeypatch.setattr(unet_module, "_SAMPLING_MATRIX_MAX_ENTRIES", 0)  # the path of large widths
-    unet = _unet()
-    sample, cond = torch.randn(2, 4, 3), torch.randn(2, 8)
-    convs = [m for m in unet.modules() if isinstance(m, _SameConv1d)]
-    with torch.no_grad():
-        first = unet.conditioned_on(cond)(sample, 5)
-        kept = [conv._kept[2] for conv in convs]
-        again = unet.conditioned_on(cond)(sample, 5)  # a new loop, the same weights: no new copy
-        assert all(conv._kept[2] is copy for conv, copy in zip(convs, kept, strict=True))
-        for conv in convs:
-            conv.weight.mul_(2.0)  # an in-place update, as an optimizer step or an EMA makes
-        updated = unet.conditioned_on(cond)(sample, 5)
-        assert all(conv._kept[2] is not copy for conv, copy in zip(convs, kept, strict=True))
-        kept = [conv._kept[2] for conv in convs]
-        for conv in convs:  # new storage (as a device or dtype move makes), its version back at 0
-            conv.weight.data = conv.weight.data.clone() * 0.5
-        restored = unet.conditioned_on(cond)(sample, 5)
-        assert all(conv._kept[2] is not copy for conv, copy in zip(convs, kept, strict=True))
-    assert torch.equal(first, again)
-    assert not torch.allclose(updated, first)
-    torch.testing.assert_close(restored, first)
-    # Under autograd nothing is kept: the copy is part of the graph of each call.
-    for conv in convs:
-        conv._kept = None
-    unet(sample, 5, cond).sum().backward()
-    assert all(conv._kept is None for conv in convs)
+    assert all(getattr(conv, cache) is None for conv in convs)
 
 
 # ----- NoiseScheduler vs diffusers ---------------------------------------------------------------------
