@@ -546,7 +546,13 @@ def test_voxel_encoder_convolves_the_shared_index_channels_once(bf16, num_points
     other[1, 6] += 0.1
     (volume, grads, _), (reference, reference_grads, _) = run(shared, other), run(None, other)
     assert torch.equal(volume, reference)
-    assert all(torch.equal(a, b) for a, b in zip(grads, reference_grads, strict=True))
+    # bfloat16 weight gradients are not bitwise repeatable on every CPU (oneDNN's AVX-512 kernels gave
+    # one layer 3e-4 apart between two runs of the same plain UNet): equal in float32, close in bfloat16
+    for grad, expected in zip(grads, reference_grads, strict=True):
+        if bf16:
+            assert (grad - expected).norm() <= 1e-2 * expected.norm() + 1e-12
+        else:
+            assert torch.equal(grad, expected)
 
 
 def test_scatter_conv3d_is_the_dense_convolution_of_a_sparse_grid():
