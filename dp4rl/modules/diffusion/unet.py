@@ -170,8 +170,12 @@ class _ConvNormMish(nn.Sequential):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        conv, norm, mish = self
-        return mish(norm(conv(x)))
+        # The norm and the activation as functions of the modules' parameters: at batch 1 a module call
+        # costs about what its kernel does, and a DDIM chunk runs these 250 times.
+        conv, norm, _ = self
+        return nn.functional.mish(
+            nn.functional.group_norm(conv(x), norm.num_groups, norm.weight, norm.bias, norm.eps)
+        )
 
 
 class _FiLMResidualBlock(nn.Module):
