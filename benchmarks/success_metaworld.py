@@ -161,7 +161,7 @@ def published_gap(settings: Settings, grid: list[Cell]) -> list[str]:
         else:
             reading = (
                 "below, and the curve's end does not rise beyond its error: the budget is not shown to be the "
-                "gap (where its failed episodes stop: `benchmarks/metaworld_failures.py <run_dir>`, read for "
+                "gap (where its failed episodes stop: `benchmarks/failures.py <run_dir>`, read for "
                 "stick-push's seed-0 cell in [data.md](data.md#metaworld-metaworldenv-and-metaworlds-scripted-policies))"
             )
         lines.append(

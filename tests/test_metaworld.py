@@ -282,8 +282,8 @@ def test_one_update_recipe_run(task, demo_root, tmp_path):
     assert f"[dp4rl] {TASKS[task]} dp4 (tiny): final success" in result.stdout + result.stderr
     assert (run_dir / "checkpoints" / "last.pt").is_file()
     assert DemoDataset(demo_root / task).config["task"] == TASKS[task]
-    if task == "mw_stick_push":  # benchmarks/metaworld_failures.py on the run: one failed 12-step episode
-        script = Path(__file__).resolve().parents[1] / "benchmarks" / "metaworld_failures.py"
+    if task == "mw_stick_push":  # benchmarks/failures.py on the run: one failed 12-step episode
+        script = Path(__file__).resolve().parents[1] / "benchmarks" / "failures.py"
         diagnosis = subprocess.run(
             [sys.executable, str(script), str(run_dir), "--episodes", "1"], capture_output=True, text=True,
             timeout=600, env=env,

@@ -180,6 +180,23 @@ def test_load_policy_gives_the_actions_of_the_recipes_evaluation(trained, data_r
     assert torch.equal(torch.stack(actions), expected[keys.ACTION])
 
 
+def test_failure_reading_replays_the_recipes_evaluation_episode(trained, data_root, benchmark_script):
+    failures = benchmark_script("failures")
+    run_dir, _ = trained
+    cfg = tiny_config(data_root)
+    seed, cpu = cfg.eval.seed + 1, torch.device("cpu")
+    policy = Policy.from_checkpoint(load_checkpoint(run_dir / "checkpoints" / "last.pt"), cpu)
+    env = make_eval_env(cfg, policy, cpu)
+    expected = rollout_episode(env, policy.env_actor(), policy.actor, seed, cfg.eval.max_steps, [keys.RGB])
+    reader = failures.progress_reader(env)
+    episode = failures.run_episode(env, policy, policy.env_actor(), reader, seed, cfg.eval.max_steps)
+    env.close()
+    assert isinstance(reader, failures.LiftProgress)
+    assert episode.steps == expected.shape[0] and (episode.frames == expected[keys.RGB].numpy()).all()
+    # an untrained tiny policy in 12 steps: the first stage, the cube where it was placed
+    assert not episode.success and episode.stage == 0 and abs(episode.measure) < 0.5
+
+
 def test_resume_after_kill_gives_the_losses_of_an_uninterrupted_run(tmp_path, data_root):
     settings = ("encoder=dp4", "preset.num_updates=8", "preset.eval_every=4")
     reference = tmp_path / "reference"

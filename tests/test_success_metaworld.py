@@ -48,8 +48,8 @@ def test_the_published_gap_is_read_from_the_learning_curves(bench, tmp_path):
     assert "does not rise beyond its error: the budget is not shown to be the gap" in lines["mw_assembly"]
     assert "not rising beyond its binomial error" in lines["mw_assembly"]
     # where the curve does not explain the gap, the report points to the failure reading instead
-    assert "benchmarks/metaworld_failures.py" in lines["mw_assembly"]
-    assert "metaworld_failures" not in lines["mw_hammer"]
+    assert "benchmarks/failures.py" in lines["mw_assembly"]
+    assert "failures.py" not in lines["mw_hammer"]
     assert "within twice the binomial error" in lines["mw_button_press"]
     assert "still rising (its last 2 evaluation(s) above the 2 before)" in lines["mw_stick_push"]
 

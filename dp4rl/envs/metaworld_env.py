@@ -159,7 +159,7 @@ class MetaWorldEnv(CameraEnv):
     Attributes:
         info (dict): MetaWorld's ``info`` of the last step (empty after a reset): its success and the
             task's stages, e.g. ``near_object``, ``grasp_success``, ``obj_to_target`` (metres), which say
-            where an unsuccessful episode stopped (``benchmarks/metaworld_failures.py`` reads them).
+            where an unsuccessful episode stopped (``benchmarks/failures.py`` reads them).
 
     Examples:
         >>> import pytest
