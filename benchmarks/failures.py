@@ -10,8 +10,8 @@ checkpoint.
 
 - Lift (robosuite's own checks): whether the gripper ever came within 3 cm of the cube's centre
   (``_gripper_to_target``, the distance its reaching reward reads), whether it ever held the cube
-  (``_check_grasp``, both fingers' pads touching it), and how high the cube rose above its start
-  (success is its centre 4 cm above the table: a rise of ~2 cm from rest); each row also has the
+  (``_check_grasp``, both fingers' pads touching it), and how high the cube's centre came above the
+  table top (placed at ~3 cm, it settles at ~2 cm; success is above 4 cm); each row also has the
   cube's start (x, y in cm from the table centre, yaw in degrees modulo the cube's 90-degree
   symmetry), to see whether the failures share a placement.
 - MetaWorld (``MetaWorldEnv.info``): whether its ``near_object`` and ``grasp_success`` flags were ever
@@ -80,9 +80,9 @@ class MetaWorldProgress:
 class LiftProgress:
     """robosuite Lift's reach, grasp and lift checks over an episode, and where the cube started."""
 
-    stages = ("never reached the cube", "reached, never grasped", "grasped, not lifted enough")
-    columns = ("start x, y (cm)", "start yaw (deg)", "closest (cm)", "grasped", "rise (cm)")
-    measure = "median rise (cm)"
+    stages = ("never reached the cube", "reached, never grasped", "grasped, never 4 cm up")
+    columns = ("start x, y (cm)", "start yaw (deg)", "closest (cm)", "grasped", "highest (cm)")
+    measure = "median highest (cm)"
 
     def __init__(self, env: RobosuiteEnv) -> None:
         self.env = env
@@ -92,10 +92,9 @@ class LiftProgress:
         position = task.sim.data.body_xpos[task.cube_body_id]
         w, x, y, z = task.sim.data.body_xquat[task.cube_body_id]
         yaw = math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))) % 90.0
-        table = task.model.mujoco_arena.table_offset
-        self.start_xy = 100 * (position[:2] - table[:2])
-        self.start_yaw, self.start_z = yaw, float(position[2])
-        self.closest, self.grasped, self.lift = math.inf, False, 0.0
+        self.table = task.model.mujoco_arena.table_offset
+        self.start_xy, self.start_yaw = 100 * (position[:2] - self.table[:2]), yaw
+        self.closest, self.grasped, self.highest = math.inf, False, -math.inf
         self.step()
 
     def step(self) -> None:
@@ -106,15 +105,16 @@ class LiftProgress:
         )
         self.closest = min(self.closest, float(distance))
         self.grasped |= bool(task._check_grasp(gripper=gripper, object_geoms=task.cube))
-        self.lift = max(self.lift, float(task.sim.data.body_xpos[task.cube_body_id][2]) - self.start_z)
+        height = float(task.sim.data.body_xpos[task.cube_body_id][2] - self.table[2])
+        self.highest = max(self.highest, height)
 
     def summary(self) -> tuple[int, tuple, float]:
         stage = 2 if self.grasped else int(self.closest <= REACH_DISTANCE)
         row = (
             f"{self.start_xy[0]:.1f}, {self.start_xy[1]:.1f}", f"{self.start_yaw:.0f}",
-            f"{100 * self.closest:.1f}", self.grasped, f"{100 * self.lift:.1f}",
+            f"{100 * self.closest:.1f}", self.grasped, f"{100 * self.highest:.1f}",
         )  # fmt: skip
-        return stage, row, 100 * self.lift
+        return stage, row, 100 * self.highest
 
 
 def progress_reader(env) -> MetaWorldProgress | LiftProgress:

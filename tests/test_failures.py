@@ -37,7 +37,7 @@ def read_episode(failures, env, actor, seed):
     torch.testing.assert_close(
         torch.as_tensor(reader.start_xy), torch.as_tensor(100 * (cube[:2] - table[:2]))
     )
-    assert reader.closest > failures.REACH_DISTANCE and not reader.grasped and abs(reader.lift) < 1e-3
+    assert reader.closest > failures.REACH_DISTANCE and not reader.grasped and 0.015 < reader.highest < 0.035
     rollout = env.rollout(100, actor, auto_reset=False, tensordict=start, callback=lambda *_: reader.step())
     reader.step()
     return bool(rollout[NEXT, SUCCESS].any()), *reader.summary()
@@ -46,12 +46,12 @@ def read_episode(failures, env, actor, seed):
 def test_lift_progress_reads_the_experts_reach_grasp_and_lift(benchmark_script, lift):
     failures = benchmark_script("failures")
     expert = make_expert("Lift", lift)
-    success, stage, row, rise = read_episode(failures, lift, expert, 100)
+    success, stage, row, highest = read_episode(failures, lift, expert, 100)
     # success: the cube's centre 4 cm above the table, ~2 cm above where it rests
-    assert success and row[3] is True and 1.5 < rise < 4.0
+    assert success and row[3] is True and 4.0 < highest < 5.0
     assert float(row[2]) < 100 * failures.REACH_DISTANCE and 0 <= float(row[1]) < 90
 
     # the same placement with the gripper held open: reached, never grasped, never lifted
-    success, stage, row, rise = read_episode(failures, lift, OpenGripper(make_expert("Lift", lift)), 100)
+    success, stage, row, highest = read_episode(failures, lift, OpenGripper(make_expert("Lift", lift)), 100)
     assert not success and failures.LiftProgress.stages[stage] == "reached, never grasped"
-    assert row[3] is False and rise < 0.5
+    assert row[3] is False and highest < 3.5  # where it was placed

@@ -193,8 +193,8 @@ def test_failure_reading_replays_the_recipes_evaluation_episode(trained, data_ro
     env.close()
     assert isinstance(reader, failures.LiftProgress)
     assert episode.steps == expected.shape[0] and (episode.frames == expected[keys.RGB].numpy()).all()
-    # an untrained tiny policy in 12 steps: the first stage, the cube where it was placed
-    assert not episode.success and episode.stage == 0 and abs(episode.measure) < 0.5
+    # an untrained tiny policy in 12 steps: the first stage, the cube on the table (placed ~3 cm up)
+    assert not episode.success and episode.stage == 0 and 1.5 < episode.measure < 3.5
 
 
 def test_resume_after_kill_gives_the_losses_of_an_uninterrupted_run(tmp_path, data_root):
