@@ -139,22 +139,28 @@ class Episode:
     frames: np.ndarray
 
 
-def run_episode(env, policy: Policy, actor, reader, seed: int, max_steps: int) -> Episode:
-    """Episode ``seed`` of the recipe's evaluation, with the task's progress read after every step."""
-    policy.actor.generator = torch.Generator().manual_seed(seed)
+def read_rollout(env, actor, reader, seed: int, max_steps: int):
+    """Episode ``seed`` of ``env`` under ``actor`` with ``reader`` read after every step: the rollout
+    and ``reader.summary()``."""
     env.set_seed(seed)
+    with torch.inference_mode():
+        start = env.reset()
+        reader.start()
+        rollout = env.rollout(
+            max_steps, actor, auto_reset=False, tensordict=start, break_when_any_done=True,
+            callback=lambda *_: reader.step(),
+        )  # fmt: skip
+    reader.step()  # the last step's state: TorchRL calls back after every step but that one
+    return rollout, reader.summary()
+
+
+def run_episode(env, policy: Policy, actor, reader, seed: int, max_steps: int) -> Episode:
+    """Episode ``seed`` of the recipe's evaluation (the actor's noise seeded ``seed`` too), read by ``reader``."""
+    policy.actor.generator = torch.Generator().manual_seed(seed)
     try:
-        with torch.inference_mode():
-            start = env.reset()
-            reader.start()
-            rollout = env.rollout(
-                max_steps, actor, auto_reset=False, tensordict=start, break_when_any_done=True,
-                callback=lambda *_: reader.step(),
-            )  # fmt: skip
+        rollout, (stage, row, measure) = read_rollout(env, actor, reader, seed, max_steps)
     finally:
         policy.actor.generator = None
-    reader.step()  # the last step's state: TorchRL calls back after every step but that one
-    stage, row, measure = reader.summary()
     success = bool(rollout["next", keys.SUCCESS].any())
     return Episode(seed, success, rollout.shape[0], stage, row, measure, rollout[keys.RGB].numpy())
 

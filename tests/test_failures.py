@@ -27,20 +27,21 @@ def lift():
 
 
 def read_episode(failures, env, actor, seed):
-    reader = failures.LiftProgress(env)
-    env.set_seed(seed)
-    start = env.reset()
-    reader.start()
-    task = env.robosuite_env
-    cube = task.sim.data.body_xpos[task.cube_body_id]
-    table = task.model.mujoco_arena.table_offset
-    torch.testing.assert_close(
-        torch.as_tensor(reader.start_xy), torch.as_tensor(100 * (cube[:2] - table[:2]))
-    )
-    assert reader.closest > failures.REACH_DISTANCE and not reader.grasped and 0.015 < reader.highest < 0.035
-    rollout = env.rollout(100, actor, auto_reset=False, tensordict=start, callback=lambda *_: reader.step())
-    reader.step()
-    return bool(rollout[NEXT, SUCCESS].any()), *reader.summary()
+    class CheckedStart(failures.LiftProgress):
+        """Checks its reading of the placement, right after the reset."""
+
+        def start(self):
+            super().start()
+            task = self.env.robosuite_env
+            cube = task.sim.data.body_xpos[task.cube_body_id]
+            table = task.model.mujoco_arena.table_offset
+            torch.testing.assert_close(
+                torch.as_tensor(self.start_xy), torch.as_tensor(100 * (cube[:2] - table[:2]))
+            )
+            assert self.closest > failures.REACH_DISTANCE and not self.grasped and 0.015 < self.highest < 0.035
+
+    rollout, summary = failures.read_rollout(env, actor, CheckedStart(env), seed, 100)
+    return bool(rollout[NEXT, SUCCESS].any()), *summary
 
 
 def test_lift_progress_reads_the_experts_reach_grasp_and_lift(benchmark_script, lift):
