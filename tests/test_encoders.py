@@ -2,6 +2,7 @@
 
 import math
 import re
+import warnings
 
 import pytest
 import torch
@@ -627,6 +628,18 @@ def test_voxel_encoder_in_bfloat16_autocast_stays_close_to_float32():
     # bfloat16 runs channels-first (oneDNN's faster layout for it): the channels-last weights of the float32
     # UNet must not pull its convolutions back to channels-last.
     assert approximate.is_contiguous()
+
+
+@pytest.mark.parametrize("native", [False, True], ids=["emulated", "native"])
+def test_voxel_encoder_warns_when_bfloat16_would_be_emulated(monkeypatch, native):
+    monkeypatch.setattr(voxel_module, "cpu_has_bf16", lambda: native)
+    td = TensorDict({VOXEL_GRID: torch.rand(2, 10, V, V, V)}, batch_size=[2])
+    fast, exact = (GlobalVoxelEncoder(voxel_resolution=V, voxel_bf16=bf16) for bf16 in (True, False))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fast(td.clone()), exact(td.clone())
+    slow = [w for w in caught if issubclass(w.category, RuntimeWarning) and "voxel_bf16" in str(w.message)]
+    assert len(slow) == (0 if native else 1)
 
 
 def test_voxel_encoder_on_the_last_frame_encodes_only_it_and_every_frame_reads_it():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -28,6 +29,12 @@ def _norm_relu(kind: str, channels: int, group_channels: int) -> list[nn.Module]
     if kind == "group":
         return [GroupNormReLU(max(1, channels // group_channels), channels)]
     return [nn.BatchNorm3d(channels), nn.ReLU(inplace=True)]
+
+
+@functools.cache
+def cpu_has_bf16() -> bool:
+    """Whether oneDNN runs bfloat16 natively on this CPU (else ``voxel_bf16`` is emulated, and slow)."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def _same_in_every_grid(channels: torch.Tensor) -> bool:
@@ -188,7 +195,8 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         voxel_bf16 (bool, optional): run the UNet under bfloat16 autocast (channels-first, where
             oneDNN's bf16 3D convolutions are fast); the volume comes out in float32. Off by default:
             it changes the numbers (relative error ~5e-3) and has not been checked on the policy's
-            success.
+            success. A CPU without bfloat16 arithmetic (oneDNN's check; e.g. AVX2-only) emulates it,
+            measured ~10x slower than float32 there: such a forward warns.
         voxel_frames (str, optional): ``"all"`` encodes every observed frame, ``"last"`` only the last
             one (the input then needs its frame axis). Defaults to ``"all"``.
         state_dim (int, optional): the size of ``agent_pos``; needed with ``voxel_pose``.
@@ -328,6 +336,12 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
         flat = grid.reshape(-1, *grid.shape[-4:])
         if pose is not None:
             pose = pose.reshape(flat.shape[0], -1)
+        if self.voxel_bf16 and grid.device.type == "cpu" and not cpu_has_bf16():
+            warnings.warn(
+                "GlobalVoxelEncoder(voxel_bf16=True) on a CPU without bfloat16 arithmetic (oneDNN emulates "
+                "it: the encoder was measured ~10x slower than in float32 on such CPUs); set voxel_bf16=False",
+                RuntimeWarning,
+            )
         with torch.autocast(grid.device.type, dtype=torch.bfloat16, enabled=self.voxel_bf16):
             volume = self._unet(flat, pose).float()
         tensordict.set(self.out_keys_source[0], volume.reshape(*batch_shape, *volume.shape[1:]))
