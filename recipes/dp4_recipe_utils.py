@@ -60,6 +60,7 @@ def make_dataset(cfg: DictConfig) -> DemoDataset:
         horizon=cfg.task.max_steps,
         num_points=cfg.preset.num_points,
         point_cloud_colors=cfg.encoder.point_colors,
+        workers=cfg.data.workers,
     )
 
 

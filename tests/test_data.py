@@ -111,6 +111,15 @@ def test_collector_collection_stores_the_plain_loops_episodes(lift_demos):
     assert stored == len(lift_demos)
 
 
+def test_collection_in_two_workers_stores_the_same_dataset(lift_demos, tmp_path):
+    """Two worker processes, each with its own env and its own expert inside it (``ExpertAction``), store
+    the episodes of the one-process collection, in attempt order."""
+    two = collect_demos("Lift", EPISODES, tmp_path, progress=False, workers=2, **SETTINGS)
+    assert two.episodes == lift_demos.episodes and two.attempts == lift_demos.attempts
+    for key, value in lift_demos.frames.items():
+        assert torch.equal(two.frames[key], value), key
+
+
 def test_stored_episode_replays_to_success(lift_demos):
     """Replaying the stored actions from the stored seed gives the stored frames, the final one too, and succeeds."""
     episode = lift_demos.episode(1)

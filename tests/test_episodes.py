@@ -1,16 +1,21 @@
 """Seeded episodes through TorchRL collectors (``dp4rl.envs.episodes``): the seed of every reset, shared by
 processes through a counter; the noise restarted per episode; ``seeded_episodes`` against the plain loop.
 
-Worker processes are exercised by the recipe's evaluation (``tests/test_distributed.py``)."""
+Worker processes are exercised here with a slow reader, and by the recipe's evaluation
+(``tests/test_distributed.py``)."""
 
+import functools
 import multiprocessing
+import time
 
 import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
+from dp4rl.data.collect import _expert_env
 from dp4rl.envs import EpisodeNoise, RobosuiteEnv, SeedEpisodes, make_expert, seeded_episodes
+from dp4rl.envs.experts.expert_action import follow_expert
 from dp4rl.keys import ACTION, AGENT_POS, EPISODE_SEED, NEXT, SUCCESS
 
 HORIZON = 300
@@ -61,6 +66,20 @@ def test_seeded_episodes_bad_arguments(door):
     with pytest.raises(TypeError, match="workers > 1 needs a picklable callable .* got an env instance"):
         next(seeded_episodes(door, expert, 0, workers=2))
     assert list(seeded_episodes(door, expert, 0, count=0)) == []
+
+
+def test_workers_hand_on_every_episode_to_a_slow_reader(door):
+    """A TorchRL worker whose rollout is not taken within a second goes on to its next episode; seeded_episodes
+    takes each one at once, so a reader that pauses longer per episode still gets them all, in seed order."""
+    make = functools.partial(_expert_env, "Door", {"use_camera": False, "horizon": HORIZON, "seed": 0})
+    expected = list(seeded_episodes(make, follow_expert(), 3, count=3))
+    read = []
+    for rollout in seeded_episodes(make, follow_expert(), 3, count=3, workers=2):
+        time.sleep(1.5)
+        read.append(rollout)
+    assert [int(r[EPISODE_SEED][0]) for r in read] == [3, 4, 5]
+    for got, want in zip(read, expected, strict=True):
+        assert torch.equal(got[ACTION], want[ACTION]) and torch.equal(got[NEXT, AGENT_POS], want[NEXT, AGENT_POS])
 
 
 class _Noise(torch.nn.Module):

@@ -14,6 +14,7 @@ says so.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import os
@@ -24,12 +25,14 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.envs import TransformedEnv
 from tqdm import tqdm
 
 from dp4rl.data.point_cloud import point_cloud_transform
 from dp4rl.data.storage import CONFIG_FILE, INDEX_FILE, DemoDataset, DemoWriter, _canonical
 from dp4rl.data.workspace import workspace_bounds
-from dp4rl.envs import env_settings, make_env, make_expert, seeded_episodes
+from dp4rl.envs import env_settings, make_env, seeded_episodes
+from dp4rl.envs.experts.expert_action import ExpertAction, follow_expert
 from dp4rl.keys import (
     ACTION,
     AGENT_POS,
@@ -97,6 +100,7 @@ def collect_demos(
     fast_render: bool = True,
     max_failures: int | None = None,
     progress: bool = True,
+    workers: int = 1,
 ) -> DemoDataset:
     """Runs the task's scripted expert in a TorchRL collector until ``root`` holds ``num_episodes`` successful episodes.
 
@@ -124,6 +128,8 @@ def collect_demos(
         max_failures (int, optional): raise after this many failed attempts in one call (an expert
             that no longer works should not loop forever). Defaults to ``num_episodes``.
         progress (bool, optional): show a tqdm bar (episodes, attempts, success rate, env steps/s).
+        workers (int, optional): processes running attempts, each with its own env and expert; the
+            dataset is the same for any number. Defaults to 1 (this process).
 
     Returns:
         DemoDataset: the dataset in ``root``.
@@ -152,27 +158,15 @@ def collect_demos(
             "%s is complete: %d episodes (%d asked), nothing to do", root, writer.num_episodes, num_episodes
         )
         return DemoDataset(root)
-    env = make_env(
+    # The expert acts inside each env (ExpertAction), so the attempts can run in worker processes.
+    create_env = functools.partial(
+        _expert_env,
         task,
-        **settings,
-        image_size=image_size,
-        horizon=horizon,
-        fast_render=fast_render,
-        seed=seed,  # also seeds the model build (object sizes), so a resumed run builds the same scene
+        # seed also seeds the model build (object sizes), so a resumed run builds the same scene.
+        dict(settings, image_size=image_size, horizon=horizon, fast_render=fast_render, seed=seed),
     )
-    try:
-        _run_expert(
-            env,
-            make_expert(task, env),
-            writer,
-            num_episodes,
-            seed,
-            max_failures,
-            progress,
-            point_cloud_transform(bounds, num_points, include_colors=point_cloud_colors),
-        )
-    finally:
-        env.close()
+    to_point_cloud = point_cloud_transform(bounds, num_points, include_colors=point_cloud_colors)
+    _run_expert(create_env, task, writer, num_episodes, seed, max_failures, progress, to_point_cloud, workers)
     logger.info("%s: %d episodes after %d attempts", root, writer.num_episodes, writer.attempts)
     return DemoDataset(root)
 
@@ -200,12 +194,20 @@ def _complete_without_final_frames(root, config, num_episodes) -> DemoDataset | 
     return stored
 
 
-def _run_expert(env, expert, writer, num_episodes, seed, max_failures, progress, to_point_cloud) -> None:
+def _expert_env(task: str, kwargs: dict) -> TransformedEnv:
+    """The task's env with its expert's action in every observation (picklable with ``functools.partial``)."""
+    return TransformedEnv(make_env(task, **kwargs), ExpertAction(task))
+
+
+def _run_expert(
+    create_env, task, writer, num_episodes, seed, max_failures, progress, to_point_cloud, workers
+) -> None:
     """Commits attempts ``writer.attempts, ...`` until ``writer`` holds ``num_episodes`` episodes.
 
-    The attempts are episodes of a TorchRL collector (:func:`~dp4rl.envs.seeded_episodes`): attempt ``k``
-    is the episode seeded ``seed + k``, each one ended by success or by the env's ``horizon``. The one
-    the collector has started when enough are committed is dropped, as a killed run's is: the next run
+    The attempts are episodes of a TorchRL collector (:func:`~dp4rl.envs.seeded_episodes`, in
+    ``workers`` processes): attempt ``k`` is the episode seeded ``seed + k``, each one ended by success
+    or by the env's ``horizon``, committed in that order whichever process ran it. The ones the
+    collector has started when enough are committed are dropped, as a killed run's are: the next run
     starts again at ``writer.attempts``.
     """
     max_failures = num_episodes if max_failures is None else max_failures
@@ -214,11 +216,11 @@ def _run_expert(env, expert, writer, num_episodes, seed, max_failures, progress,
     bar = tqdm(
         total=num_episodes,
         initial=writer.num_episodes,
-        desc=f"{env.task} demos",
+        desc=f"{task} demos",
         unit="ep",
         disable=not progress,
     )
-    attempts = seeded_episodes(env, expert, seed + writer.attempts)
+    attempts = seeded_episodes(create_env, follow_expert(), seed + writer.attempts, workers=workers)
     with bar, closing(attempts):
         for rollout in attempts:
             steps += rollout.shape[0]
@@ -234,7 +236,7 @@ def _run_expert(env, expert, writer, num_episodes, seed, max_failures, progress,
             )
             if failures > max_failures:
                 raise RuntimeError(
-                    f"collect_demos({env.task!r}): {failures} failed attempts in this run, more than "
+                    f"collect_demos({task!r}): {failures} failed attempts in this run, more than "
                     f"max_failures={max_failures}; the expert is not solving the task"
                 )
             if writer.num_episodes >= num_episodes:
@@ -262,6 +264,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--point-cloud-colors", action="store_true", help="store xyz+rgb point clouds")
     parser.add_argument("--slow-render", action="store_true", help="keep shadows, reflections and the skybox")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--workers", type=int, default=1, help="processes running attempts (same dataset)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     collect_demos(
@@ -279,6 +282,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         point_cloud_colors=args.point_cloud_colors,
         fast_render=not args.slow_render,
         progress=not args.no_progress,
+        workers=args.workers,
     )
 
 

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import functools
 import multiprocessing
+import queue
+import threading
 from collections.abc import Callable, Iterator, Sequence
 
 import torch
@@ -230,11 +232,14 @@ def seeded_episodes(
         return
     if workers == 1:
         collector, made = _collector_here(create_env_fn, policy, seed, keys)
+        rollouts = iter(collector)
     else:
         collector, made = _collector_in_workers(create_env_fn, policy, seed, workers), None
+        rollouts = _taken_at_once(collector, seed, count)
     try:
-        yield from _in_seed_order(collector, seed, count, keys)
+        yield from _in_seed_order(rollouts, seed, count, keys)
     finally:
+        rollouts.close()
         if workers == 1:
             # The env stays: a given one is the caller's, a made one is closed below.
             collector.shutdown(close_env=False)
@@ -299,10 +304,47 @@ def _select(tensordict: TensorDictBase, keys: tuple) -> TensorDictBase:
     return tensordict.select(*keys)
 
 
-def _in_seed_order(collector, seed: int, count: int | None, keys) -> Iterator[TensorDictBase]:
+def _taken_at_once(collector: MultiAsyncCollector, seed: int, count: int | None) -> Iterator[TensorDictBase]:
+    """The workers' rollouts, taken from them by a thread as soon as each one ends, and handed on in that order.
+
+    A TorchRL worker hands a rollout over through a one-slot queue and, when it is not taken within a
+    second, goes on to its next episode: a consumer that spends longer than that on a rollout (a
+    demo's point clouds and commit) would lose episodes, and wait for their seeds forever (measured:
+    a 4 s pause per rollout hung two workers' Lift episodes). The thread stops once the episodes
+    ``seed .. seed + count - 1`` have all arrived, or when this iterator is closed.
+    """
+    arrived: queue.Queue = queue.Queue()
+    stop = threading.Event()
+
+    def take() -> None:
+        missing = None if count is None else set(range(seed, seed + count))
+        try:
+            for rollout in collector:
+                arrived.put(rollout)
+                if missing is not None:
+                    missing.discard(int(rollout.get(EPISODE_SEED)[0]))
+                if stop.is_set() or missing == set():
+                    break
+        except BaseException as error:  # handed on: raised where the rollouts are read
+            arrived.put(error)
+        arrived.put(None)
+
+    thread = threading.Thread(target=take, name="seeded_episodes", daemon=True)
+    thread.start()
+    try:
+        while (item := arrived.get()) is not None:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()  # before the collector shuts down: at most the episode a worker is running
+
+
+def _in_seed_order(rollouts, seed: int, count: int | None, keys) -> Iterator[TensorDictBase]:
     arrived: dict[int, TensorDictBase] = {}
     wanted = seed
-    for rollout in collector:
+    for rollout in rollouts:
         episode_seed = int(rollout.get(EPISODE_SEED)[0])
         if count is not None and episode_seed >= seed + count:
             continue  # a worker's episode past the last

@@ -18,6 +18,7 @@ data:
   root: data/${task.name}-${preset.image_size}px   # demos are collected here when missing
   num_demos: ${preset.num_demos}
   seed: 0                 # demo attempt k uses seed + k; evaluation seeds start at eval.seed
+  workers: ${preset.demo_workers}   # processes collecting missing demos (the same dataset for any number)
 
 # Diffusion Policy's horizon terms (paper: 4, 2, 3).
 horizon: 4

@@ -341,6 +341,7 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
                 "GlobalVoxelEncoder(voxel_bf16=True) on a CPU without bfloat16 arithmetic (oneDNN emulates "
                 "it: the encoder was measured ~10x slower than in float32 on such CPUs); set voxel_bf16=False",
                 RuntimeWarning,
+                stacklevel=1,  # the caller is a torch or tensordict wrapper: point at this check
             )
         with torch.autocast(grid.device.type, dtype=torch.bfloat16, enabled=self.voxel_bf16):
             volume = self._unet(flat, pose).float()

@@ -8,6 +8,7 @@ num_updates: 2400
 eval_every: 1200
 eval_episodes: 20
 eval_workers: 2  # evaluation env processes: 2 use both cores while training waits (28 s less per 20-episode evaluation, same episodes)
+demo_workers: 2  # processes collecting missing demos (data.workers): both cores, the same dataset
 voxel_bounds: workspace   # the crop box at V=16 (a 2.7 m view at 16 voxels would be 17 cm each)
 precompute_transforms: true  # points and voxel grids once per stored frame (~0.25 MB each), not per sample: -55 ms an update
 lr_warmup_steps: 100

@@ -8,6 +8,7 @@ num_updates: 100000
 eval_every: 5000
 eval_episodes: 50
 eval_workers: 1  # evaluation env processes (eval.workers)
+demo_workers: 1  # processes collecting missing demos (data.workers)
 voxel_bounds: scene   # the paper's global grid: the whole view, from the uncropped cloud
 precompute_transforms: false  # a 100^3 voxel grid is 40 MB a frame: computed per sample instead of held for every frame
 lr_warmup_steps: 500

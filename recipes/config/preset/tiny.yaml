@@ -8,6 +8,7 @@ num_updates: 4
 eval_every: 2
 eval_episodes: 1
 eval_workers: 1  # evaluation env processes (eval.workers)
+demo_workers: 1  # processes collecting missing demos (data.workers)
 voxel_bounds: workspace
 precompute_transforms: true
 lr_warmup_steps: 2
