@@ -7,7 +7,8 @@ variant is built once and timed in rounds (before, after, before, after, ...; ``
 and the medians of this process's CPU time and of the wall time are printed with the load average:
 
 - demos/minute: ``collect_demos`` of ``--demos`` Lift demos at 84x84 into a fresh folder (env start-up,
-  expert, point clouds, fsync), before (``env.rollout`` per attempt) and after (a ``Collector``);
+  expert, point clouds, fsync), before (``env.rollout`` per attempt) and after (a ``Collector``, and a
+  ``MultiAsyncCollector`` on ``--workers`` processes, each env with its ``ExpertAction``; the same dataset);
 - evaluation episodes/minute: the recipe's ``evaluate`` of an untrained ``cpu``-preset DP4 policy (in eval
   mode, as the EMA policy) on ``--episodes`` Lift episodes of ``--steps`` steps, in this process and on
   ``--workers`` worker processes (before: the serial loop on the recipe's one long-lived env, and a
@@ -17,7 +18,7 @@ and the medians of this process's CPU time and of the wall time are printed with
   and closing the workers, which every evaluation pays. The first round checks that all four give the
   same success rate and the same frames.
 
-Run: ``OMP_NUM_THREADS=1 python benchmarks/collectors.py [--demos 3] [--episodes 4] [--steps 30]``.
+Run: ``OMP_NUM_THREADS=1 python benchmarks/collectors.py [--demos 3] [--episodes 4] [--steps 30] [--parts demos]``.
 """
 
 from __future__ import annotations
@@ -67,18 +68,24 @@ def load_before(revision: str, folder: Path) -> dict[str, object]:
     return {name: importlib.import_module(name) for name in BEFORE_FILES.values()}
 
 
-def collection_variants(before_collect, demos: int) -> dict[str, object]:
-    def collect(module):
+def collection_variants(before_collect, demos: int, workers: int) -> dict[str, object]:
+    def collect(module, **kwargs):
         def run():
             root = tempfile.mkdtemp(prefix="dp4rl-collectors-")
             try:
-                module.collect_demos(TASK, demos, root, image_size=IMAGE_SIZE, horizon=HORIZON, progress=False)
+                module.collect_demos(
+                    TASK, demos, root, image_size=IMAGE_SIZE, horizon=HORIZON, progress=False, **kwargs
+                )
             finally:
                 shutil.rmtree(root)
 
         return run
 
-    return {"before: env.rollout loop": collect(before_collect), "after: Collector": collect(after_collect)}
+    return {
+        "before: env.rollout loop": collect(before_collect),
+        "after: Collector": collect(after_collect),
+        f"after: MultiAsyncCollector, {workers} workers": collect(after_collect, workers=workers),
+    }
 
 
 def evaluation_variants(before_recipe, args, data_root: str) -> tuple[dict[str, object], list]:
@@ -141,14 +148,18 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=30, help="steps per evaluation episode")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3, help="timed rounds (after one warm-up round)")
+    parser.add_argument("--parts", nargs="+", choices=("demos", "evaluation"), default=["demos", "evaluation"])
     args = parser.parse_args()
     scratch = Path(tempfile.mkdtemp(prefix="dp4rl-collectors-"))
     try:
         before = load_before(args.before, scratch)
-        timings = time_interleaved(
-            collection_variants(before["before_collect"], args.demos), repeats=args.repeats, warmup=1
-        )
-        report(f"Demo collection: {args.demos} {TASK} demos at {IMAGE_SIZE}x{IMAGE_SIZE}", timings, args.demos, "demos")
+        if "demos" in args.parts:
+            variants = collection_variants(before["before_collect"], args.demos, args.workers)
+            timings = time_interleaved(variants, repeats=args.repeats, warmup=1)
+            title = f"Demo collection: {args.demos} {TASK} demos at {IMAGE_SIZE}x{IMAGE_SIZE}"
+            report(title, timings, args.demos, "demos")
+        if "evaluation" not in args.parts:
+            return
         variants, results = evaluation_variants(before["before_dp4_recipe_utils"], args, str(scratch / "demos"))
         timings = time_interleaved(variants, repeats=args.repeats, warmup=1)
         check_same(results)
