@@ -13,9 +13,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
-from dp4rl.data.collect import _expert_env
 from dp4rl.envs import EpisodeNoise, RobosuiteEnv, SeedEpisodes, make_expert, seeded_episodes
-from dp4rl.envs.experts.expert_action import follow_expert
+from dp4rl.envs.experts import expert_env, follow_expert
 from dp4rl.keys import ACTION, AGENT_POS, EPISODE_SEED, NEXT, SUCCESS
 
 HORIZON = 300
@@ -68,10 +67,10 @@ def test_seeded_episodes_bad_arguments(door):
     assert list(seeded_episodes(door, expert, 0, count=0)) == []
 
 
-def test_workers_hand_on_every_episode_to_a_slow_reader(door):
+def test_workers_hand_on_every_episode_to_a_slow_reader():
     """A TorchRL worker whose rollout is not taken within a second goes on to its next episode; seeded_episodes
     takes each one at once, so a reader that pauses longer per episode still gets them all, in seed order."""
-    make = functools.partial(_expert_env, "Door", {"use_camera": False, "horizon": HORIZON, "seed": 0})
+    make = functools.partial(expert_env, "Door", use_camera=False, horizon=HORIZON, seed=0)
     expected = list(seeded_episodes(make, follow_expert(), 3, count=3))
     read = []
     for rollout in seeded_episodes(make, follow_expert(), 3, count=3, workers=2):

@@ -25,14 +25,13 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import TransformedEnv
 from tqdm import tqdm
 
 from dp4rl.data.point_cloud import point_cloud_transform
 from dp4rl.data.storage import CONFIG_FILE, INDEX_FILE, DemoDataset, DemoWriter, _canonical
 from dp4rl.data.workspace import workspace_bounds
-from dp4rl.envs import env_settings, make_env, seeded_episodes
-from dp4rl.envs.experts.expert_action import ExpertAction, follow_expert
+from dp4rl.envs import env_settings, seeded_episodes
+from dp4rl.envs.experts.expert_action import expert_env, follow_expert
 from dp4rl.keys import (
     ACTION,
     AGENT_POS,
@@ -160,10 +159,13 @@ def collect_demos(
         return DemoDataset(root)
     # The expert acts inside each env (ExpertAction), so the attempts can run in worker processes.
     create_env = functools.partial(
-        _expert_env,
+        expert_env,
         task,
-        # seed also seeds the model build (object sizes), so a resumed run builds the same scene.
-        dict(settings, image_size=image_size, horizon=horizon, fast_render=fast_render, seed=seed),
+        **settings,
+        image_size=image_size,
+        horizon=horizon,
+        fast_render=fast_render,
+        seed=seed,  # also seeds the model build (object sizes), so a resumed run builds the same scene
     )
     to_point_cloud = point_cloud_transform(bounds, num_points, include_colors=point_cloud_colors)
     _run_expert(create_env, task, writer, num_episodes, seed, max_failures, progress, to_point_cloud, workers)
@@ -192,11 +194,6 @@ def _complete_without_final_frames(root, config, num_episodes) -> DemoDataset | 
         "(collect into a new root to train on them)", root, len(stored.episodes)
     )
     return stored
-
-
-def _expert_env(task: str, kwargs: dict) -> TransformedEnv:
-    """The task's env with its expert's action in every observation (picklable with ``functools.partial``)."""
-    return TransformedEnv(make_env(task, **kwargs), ExpertAction(task))
 
 
 def _run_expert(

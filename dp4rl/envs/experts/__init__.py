@@ -3,7 +3,7 @@ task (MetaWorld's own scripted policies, registered when MetaWorld is installed)
 
 from dp4rl.envs.experts.base import EXPERTS, ScriptedExpert, make_expert, register_expert
 from dp4rl.envs.experts.door import DoorExpert
-from dp4rl.envs.experts.expert_action import EXPERT_ACTION, ExpertAction, follow_expert
+from dp4rl.envs.experts.expert_action import EXPERT_ACTION, ExpertAction, expert_env, follow_expert
 from dp4rl.envs.experts.lift import LiftExpert
 from dp4rl.envs.experts.metaworld import MetaWorldExpert
 from dp4rl.envs.experts.pick_place_can import PickPlaceCanExpert
@@ -19,6 +19,7 @@ __all__ = [
     "PickPlaceCanExpert",
     "ScriptedExpert",
     "StackExpert",
+    "expert_env",
     "follow_expert",
     "make_expert",
     "register_expert",

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.envs import Transform
+from torchrl.envs import Transform, TransformedEnv
 
 from dp4rl.envs.experts.base import make_expert
+from dp4rl.envs.factory import make_env
 from dp4rl.keys import ACTION
 
-__all__ = ["EXPERT_ACTION", "ExpertAction", "follow_expert"]
+__all__ = ["EXPERT_ACTION", "ExpertAction", "expert_env", "follow_expert"]
 
 EXPERT_ACTION = "expert_action"
 
@@ -64,3 +67,9 @@ class ExpertAction(Transform):
 def follow_expert(key: str = EXPERT_ACTION) -> TensorDictModule:
     """The policy of an env with :class:`ExpertAction`: ``action`` is a copy of the expert's (picklable)."""
     return TensorDictModule(nn.Identity(), in_keys=[key], out_keys=[ACTION])
+
+
+def expert_env(task: str, **kwargs: Any) -> TransformedEnv:
+    """``make_env(task, **kwargs)`` with :class:`ExpertAction` appended: an env factory for collector workers
+    (picklable as ``functools.partial(expert_env, task, ...)``), whose policy is :func:`follow_expert`."""
+    return TransformedEnv(make_env(task, **kwargs), ExpertAction(task))
