@@ -585,7 +585,7 @@ def test_scatter_conv3d_is_the_dense_convolution_of_a_sparse_grid():
 # Switching oneDNN off warns that its TF32 mode has no Intel GPU to run on.
 @pytest.mark.filterwarnings("ignore:TF32 acceleration")
 def test_voxel_encoder_at_batch_one_takes_onednn_and_matches_pytorchs_own_path():
-    from dp4rl.modules.encoders.voxel import _Conv3d
+    from dp4rl.modules.encoders.voxel_conv import Conv3d
 
     torch.manual_seed(0)
     encoder = GlobalVoxelEncoder(voxel_resolution=V, voxel_pose=True, state_dim=STATE_DIM).eval()
@@ -595,7 +595,7 @@ def test_voxel_encoder_at_batch_one_takes_onednn_and_matches_pytorchs_own_path()
         with torch.backends.mkldnn.flags(enabled=False):  # PyTorch's own kernels, im2col at batch 1
             reference = encoder(td.clone())[FEATURE_VOLUME]
     assert (fast - reference).abs().max() < 1e-5
-    conv = _Conv3d(10, 8, 3, stride=2, padding=1)
+    conv = Conv3d(10, 8, 3, stride=2, padding=1)
     x = torch.randn(1, 10, V, V, V).contiguous(memory_format=torch.channels_last_3d).requires_grad_(True)
     for grad_mode in (False, True):  # inference (a control step) and training (the shared channels' grid)
         with torch.set_grad_enabled(grad_mode), torch.profiler.profile(record_shapes=True) as profile:
@@ -717,3 +717,38 @@ def test_max_pool_is_max_in_both_modes_and_keeps_max_gradient():
     # max's backward: one unit of gradient per output, at its argmax.
     assert torch.equal(grad.sum(dim=-2), torch.ones_like(expected))
     assert torch.equal(grad, (x == expected.unsqueeze(-2)).double())
+
+
+@pytest.mark.parametrize(
+    "transposed,stride,size",
+    [(False, 1, 8), (False, 2, 8), (True, 2, 4), (False, 2, 16), (True, 2, 8)],
+    ids=["conv-s1", "conv-s2", "transposed", "conv-above-the-bound", "transposed-above-the-bound"],
+)
+def test_voxel_unet_layers_weight_gradient_as_a_forward_convolution_matches_pytorchs(transposed, stride, size):
+    from dp4rl.modules.encoders import voxel_conv
+
+    torch.manual_seed(0)
+    kind, reference_kind = (
+        (voxel_conv.ConvTranspose3d, nn.ConvTranspose3d) if transposed else (voxel_conv.Conv3d, nn.Conv3d)
+    )
+    extra = {"output_padding": stride - 1} if transposed else {}
+    layer = kind(6, 5, 3, stride=stride, padding=1, bias=False, **extra)
+    reference = reference_kind(6, 5, 3, stride=stride, padding=1, bias=False, **extra)
+    reference.load_state_dict(layer.state_dict())
+    x = torch.randn(3, 6, size, size, size).contiguous(memory_format=torch.channels_last_3d).requires_grad_(True)
+    out, expected = layer(x), reference(x)
+    largest = max(x[0, 0].numel(), out[0, 0].numel())
+    taken = largest <= voxel_conv.WEIGHT_GRAD_AS_CONV_MAX_VOXELS
+    assert ("WeightGradAsConv" in type(out.grad_fn).__name__) == taken
+    torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
+    upstream = torch.randn_like(expected)
+    grads = torch.autograd.grad(out, (x, layer.weight), upstream)
+    expected_grads = torch.autograd.grad(expected, (x, reference.weight), upstream)
+    for grad, expected_grad in zip(grads, expected_grads, strict=True):
+        torch.testing.assert_close(grad, expected_grad, atol=1e-4, rtol=1e-5)
+    # Inference, a batch of one, and the input's gradient alone take PyTorch's usual autograd.
+    with torch.no_grad():
+        torch.testing.assert_close(layer(x), expected, atol=1e-5, rtol=0)
+    assert "WeightGradAsConv" not in type(layer(x[:1]).grad_fn).__name__
+    layer.weight.requires_grad_(False)
+    assert "WeightGradAsConv" not in type(layer(x).grad_fn).__name__

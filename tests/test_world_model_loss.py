@@ -387,6 +387,24 @@ def test_max_frames_renders_only_the_first_batch_elements():
     assert torch.equal(subset(batch)["loss_3d"], expected)
 
 
+def test_max_frames_gives_the_feature_volume_its_gradient_in_the_volumes_layout():
+    # The 3D UNet's volume is channels-last: a gradient in another layout costs its backward a copy.
+    regressor = GaussianRegressor(8, PLANE_BOUNDS, hidden_dim=16)
+    batch = plane_batch(torch.rand(3, 2) * 2 - 1)
+    volume = torch.randn(3, 2, 8, 8, 8, 8).permute(0, 1, 5, 2, 3, 4).detach().requires_grad_(True)
+    batch.set("feature_volume", volume)
+    grads = []
+    for max_frames, rows in ((2, batch), (None, batch[:2])):
+        loss = GaussianWorldModelLoss(regressor, None, GaussianRasterizer(16, 16), num_gaussians=32,
+                                      use_dynamics=False, max_frames=max_frames)
+        torch.manual_seed(0)
+        grads.append(torch.autograd.grad(loss(rows)[LOSS_3D], volume)[0])
+    capped, reference = grads
+    assert capped.stride() == volume.stride()
+    assert reference[:2].abs().sum() > 0
+    torch.testing.assert_close(capped, reference, atol=0, rtol=0)
+
+
 def test_max_frames_renders_the_first_rows_only():
     batch = plane_batch(torch.rand(3, 2) * 2 - 1)
     with torch.no_grad():

@@ -266,9 +266,13 @@ class GaussianWorldModelLoss(LossModule):
         return [LOSS_3D, LOSS_4D]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        # Only what is read: indexing rows below would copy every other entry (voxel grids, clouds).
+        tensordict = tensordict.select(*self.in_keys, strict=False)
         if self.max_frames is not None and tensordict.batch_size[0] > self.max_frames:
             # Training batches are drawn at random, so their first rows are a random subset.
+            volume = tensordict.get(self.tensor_keys.feature_volume)
             tensordict = tensordict[: self.max_frames]
+            tensordict.set(self.tensor_keys.feature_volume, _LeadingRows.apply(volume, self.max_frames))
         gaussians, features = self.reconstruct(tensordict)
         terms = {"3d": self.frame_terms(gaussians, self.targets(tensordict, next_frame=False))}
         valid = self.next_frame_valid(tensordict) if self.use_dynamics else None
@@ -379,6 +383,28 @@ class GaussianWorldModelLoss(LossModule):
             # Every pixel: opaque where there is something to explain, transparent elsewhere.
             "coverage": (alpha - targets.depth_mask.to(alpha.dtype)).square().mean(),
         }
+
+
+class _LeadingRows(torch.autograd.Function):
+    """``x[:count]``, with its gradient laid out as ``x`` is.
+
+    Autograd's slice backward pads the gradient into a contiguous zero tensor. For the 3D UNet's
+    channels-last feature volume, the point encoder's gradient is then summed into that layout, and
+    the UNet's backward copies the sum back to channels-last (2.4 ms of a cpu-preset update).
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, count: int) -> torch.Tensor:
+        ctx.layout = x.shape, x.stride()
+        return x[:count].clone()
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        shape, stride = ctx.layout
+        out = torch.empty_strided(shape, stride, dtype=grad.dtype, device=grad.device).zero_()
+        out[: grad.shape[0]] = grad
+        return out, None
 
 
 def _read(

@@ -17,6 +17,7 @@ from dp4rl.geometry import VOXEL_CHANNELS, VOXEL_INDEX_CHANNELS
 from dp4rl.keys import AGENT_POS, FEATURE_VOLUME, GLOBAL_FEAT, VOXEL_GRID
 from dp4rl.modules.encoders.group_norm import GroupNormReLU
 from dp4rl.modules.encoders.pooling import max_pool
+from dp4rl.modules.encoders.voxel_conv import Conv3d, ConvTranspose3d
 
 __all__ = ["GlobalVoxelEncoder"]
 
@@ -82,44 +83,11 @@ def _scatter_conv3d(
     return out.view(n, *size, out_channels).permute(0, 4, 1, 2, 3)
 
 
-class _Conv3d(nn.Conv3d):
-    """``nn.Conv3d`` that takes oneDNN's kernel at batch 1 on CPU.
-
-    PyTorch's CPU heuristic sends a batch of one to its im2col path (``slow_conv3d``), which for the
-    first 3x3x3 layer at ``V = 16`` is ~5x slower than oneDNN's (1.3 vs 0.25 ms, one thread): a
-    control step encodes one frame, and the first layer's shared channels are one grid in training
-    (forward+backward 0.85 vs 1.27 ms). The weight is kept channels-last, the layout oneDNN reads with
-    channels-last input, instead of being copied into it on every call (the whole UNet at batch 1:
-    2.40 -> 2.14 ms). Same parameters and state dict values as ``nn.Conv3d``.
-    """
-
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self.to(memory_format=torch.channels_last_3d)
-
-    def _conv_forward(self, input: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-        if torch.is_autocast_enabled(input.device.type):
-            # The bfloat16 UNet runs channels-first, oneDNN's faster layout for it: a channels-last weight
-            # would pull every convolution back to channels-last.
-            weight = weight.clone(memory_format=torch.contiguous_format)
-        if (
-            input.shape[0] == 1
-            and input.device.type == "cpu"
-            and input.dtype == torch.float32
-            and weight.dtype == torch.float32
-            and self.padding_mode == "zeros"
-            and torch.backends.mkldnn.is_available()
-            and torch.backends.mkldnn.enabled
-        ):
-            return torch.mkldnn_convolution(input, weight, bias, self.padding, self.stride, self.dilation, self.groups)
-        return super()._conv_forward(input, weight, bias)
-
-
 def _conv_block(
     in_channels: int, out_channels: int, stride: int, norm: str, group_channels: int
 ) -> nn.Sequential:
     return nn.Sequential(
-        _Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
+        Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
         *_norm_relu(norm, out_channels, group_channels),
     )
 
@@ -127,7 +95,7 @@ def _conv_block(
 def _up_block(in_channels: int, out_channels: int, norm: str, group_channels: int) -> nn.Sequential:
     # output_padding=1 makes a stride-2 transposed conv exactly double the size: (V/2) -> V.
     return nn.Sequential(
-        nn.ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False),
+        ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False),
         *_norm_relu(norm, out_channels, group_channels),
     )
 
@@ -294,7 +262,7 @@ class GlobalVoxelEncoder(TensorDictModuleBase):
             for c_in, c_out in ((c0, c1), (c1, c2), (c2, c3))
         )
         self.up = nn.ModuleList(up(c_in, c_out) for c_in, c_out in ((c3, c2), (c2, c1), (c1, c0)))
-        self.head = _Conv3d(c0, volume_channels, 1)
+        self.head = Conv3d(c0, volume_channels, 1)
         self.pose_projection = nn.Linear(state_dim, c3) if voxel_pose else None
         self.global_projection = (
             nn.Sequential(nn.Linear(volume_channels, global_feature_dim), nn.LayerNorm(global_feature_dim))
