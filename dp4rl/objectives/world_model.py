@@ -395,14 +395,15 @@ class _LeadingRows(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, count: int) -> torch.Tensor:
-        ctx.layout = x.shape, x.stride()
+        ctx.save_for_backward(x)
         return x[:count].clone()
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
-        shape, stride = ctx.layout
-        out = torch.empty_strided(shape, stride, dtype=grad.dtype, device=grad.device).zero_()
+        (x,) = ctx.saved_tensors
+        # preserve_format keeps a dense input's strides (an expanded one's gradient comes out contiguous).
+        out = torch.zeros_like(x, dtype=grad.dtype, memory_format=torch.preserve_format)
         out[: grad.shape[0]] = grad
         return out, None
 
