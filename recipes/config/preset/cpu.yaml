@@ -4,8 +4,8 @@ num_demos: 40
 image_size: 84
 num_points: 256
 batch_size: 16
-num_updates: 2400
-eval_every: 1200
+num_updates: 3000
+eval_every: 1500
 eval_episodes: 20
 eval_workers: 2  # evaluation env processes: 2 use both cores while training waits (28 s less per 20-episode evaluation, same episodes)
 demo_workers: 2  # processes collecting missing demos (data.workers): both cores, the same dataset
