@@ -454,3 +454,33 @@ def test_composite_rejects_boxes_outside_the_image():
     with pytest.raises(ValueError, match="Gaussian ids"):
         composite(*args[:-1], torch.tensor([[1]]), torch.zeros(1, 1, 2, dtype=torch.long),
                   torch.ones(1, 1, 2, dtype=torch.long), one, 4, 4, 0.99)
+
+
+@pytest.mark.parametrize("depth_mode", ["accumulated", "expected"])
+def test_numba_render_in_one_function_equals_the_chained_steps(depth_mode):
+    # Cameras without a gradient take the one-Function render; a camera with one takes the torch projection
+    # and the compiled compositing: both must give the same renders and Gaussian gradients.
+    gen = torch.Generator().manual_seed(8)
+    height, width = 14, 12
+    scene = random_scene(40, gen, batch=(2,))
+    k = intrinsics(height, width).expand(2, 3, 3)
+    cameras = look_at((0.9, -0.5, 0.6), (0.0, 0.0, 0.0)).expand(2, 4, 4)
+    raster = GaussianRasterizer(height, width, background=(0.3, 0.6, 0.1), depth_mode=depth_mode, backend="numba")
+    upstream = [torch.randn(2, height, width, c, generator=gen, dtype=torch.float64) for c in (3, 1, 1)]
+    results = []
+    for camera_grad in (False, True):
+        leaves = scene.clone()
+        for name in ("means", "quats", "scales", "opacities", "colors"):
+            getattr(leaves, name).requires_grad_(True)
+        camera = cameras.clone().requires_grad_(camera_grad)
+        outputs = raster(leaves, k, camera)
+        loss = sum((out * grad).sum() for out, grad in zip(outputs, upstream, strict=True))
+        parameters = [getattr(leaves, name) for name in ("means", "quats", "scales", "opacities", "colors")]
+        grads = torch.autograd.grad(loss, parameters + ([camera] if camera_grad else []))
+        assert (camera_grad and grads[-1].abs().sum() > 0) or not camera_grad
+        results.append((outputs, grads[:5]))
+    (fused, fused_grads), (chained, chained_grads) = results
+    for a, b in zip(fused, chained, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    for a, b in zip(fused_grads, chained_grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)

@@ -4,6 +4,8 @@ The ``"numba"`` backend of :class:`~dp4rl.modules.gaussian.GaussianRasterizer`: 
 projects the Gaussians and computes each one's sigma limit; :func:`footprints` decides each one's
 pixel box and depth rank (the torch backend's rule, compiled), and :func:`composite` turns those into
 the per-pixel sums ``sum w_i c_i``, ``sum w_i z_i`` and ``sum w_i`` in one ``torch.autograd.Function``.
+(:mod:`~dp4rl.modules.gaussian.numba_render` runs the same kernels, with the projection's, as one
+Function.)
 
 The kernels are Gaussian-major. Each image keeps a per-pixel state (transmittance and running sums,
 float64 whatever the input dtype), and its Gaussians are visited once, front to back, each over the
@@ -241,19 +243,49 @@ def _arguments(order, lo, extent, limit, means2d, conics, opacities, depths, col
     """The kernels' leading arguments: contiguous NumPy views; pixel coordinates and 1/2 in the input dtype."""
     arrays = [t.detach().contiguous().numpy() for t in (order, lo, extent, limit, means2d, conics, opacities,
                                                          depths, colors)]
-    dtype = arrays[4].dtype
+    return _array_arguments(*arrays, width, height, alpha_max)
+
+
+def _array_arguments(order, lo, extent, limit, means2d, conics, opacities, depths, colors, width, height, alpha_max):
+    """:func:`_arguments` from contiguous NumPy arrays."""
+    dtype = means2d.dtype
     coords = np.arange(max(width, height) + 1, dtype=dtype)
-    return (*arrays, coords, dtype.type(0.5), float(alpha_max), int(width))
+    return (order, lo, extent, limit, means2d, conics, opacities, depths, colors, coords, dtype.type(0.5),
+            float(alpha_max), int(width))
+
+
+def _run_forward(args, height: int) -> tuple[np.ndarray, int]:
+    """The forward kernel on :func:`_arguments`: the per-pixel state ``[B, H * W, 8]`` and the pair count."""
+    order, lo, extent, colors, width = args[0], args[1], args[2], args[8], args[-1]
+    _check(order, lo, extent, colors, width, height)
+    state = np.empty((order.shape[0], height * width, 8))
+    pairs = _forward_kernel(*args, state)
+    return state, int(pairs)
+
+
+def _run_backward(args, state: np.ndarray, grad_sums: np.ndarray) -> np.ndarray:
+    """Per Gaussian ``[B, G, 10]``: d means2d (2), d conics (3), d opacity, d depth, d colors (3)."""
+    grads = np.zeros((*args[0].shape, 10))
+    _backward_kernel(*args, state, grad_sums, grads)
+    return grads
 
 
 def _forward(order, lo, extent, limit, means2d, conics, opacities, depths, colors, width, height, alpha_max):
     """The forward kernel's per-pixel state ``[B, H * W, 8]`` (the 5 sums first) and its pair count."""
     args = _arguments(order, lo, extent, limit, means2d, conics, opacities, depths, colors, width, height,
                       alpha_max)
-    _check(*args[:3], colors, width, height)
-    state = np.empty((order.shape[0], height * width, 8))
-    pairs = _forward_kernel(*args, state)
-    return torch.from_numpy(state), int(pairs)
+    state, pairs = _run_forward(args, height)
+    return torch.from_numpy(state), pairs
+
+
+def _footprint_arrays(means2d, radii, visible, depths, limit, width: int, height: int) -> tuple[np.ndarray, ...]:
+    """:func:`footprints` on contiguous NumPy arrays: ``(order, lo, extent)``."""
+    dtype = means2d.dtype.type
+    shape = depths.shape
+    order, lo, extent = np.empty(shape, np.int64), np.empty((*shape, 2), np.int64), np.empty((*shape, 2), np.int64)
+    _footprints_kernel(means2d, radii, visible, depths, limit, dtype(0), dtype(1), dtype(2), dtype(3), dtype(width),
+                       dtype(height), order, lo, extent)
+    return order, lo, extent
 
 
 def footprints(proj, limit: torch.Tensor, width: int, height: int) -> tuple[torch.Tensor, ...]:
@@ -266,11 +298,7 @@ def footprints(proj, limit: torch.Tensor, width: int, height: int) -> tuple[torc
     of it at a few hundred Gaussians.
     """
     arrays = [t.detach().contiguous().numpy() for t in (proj.means2d, proj.radii, proj.visible, proj.depths, limit)]
-    dtype = arrays[0].dtype.type
-    shape = proj.depths.shape
-    order, lo, extent = np.empty(shape, np.int64), np.empty((*shape, 2), np.int64), np.empty((*shape, 2), np.int64)
-    _footprints_kernel(*arrays, dtype(0), dtype(1), dtype(2), dtype(3), dtype(width), dtype(height), order, lo,
-                       extent)
+    order, lo, extent = _footprint_arrays(*arrays, width, height)
     return torch.from_numpy(order), torch.from_numpy(lo), torch.from_numpy(extent), limit
 
 
@@ -309,9 +337,7 @@ class _Composite(torch.autograd.Function):
     def backward(ctx, grad_sums):
         means2d, conics, opacities, depths, colors, order, lo, extent, limit, state = ctx.saved_tensors
         args = _arguments(order, lo, extent, limit, means2d, conics, opacities, depths, colors, *ctx.size)
-        # Per Gaussian: d means2d (2), d conics (3), d opacity, d depth, d colors (3).
-        grads = np.zeros((*order.shape, 10))
-        _backward_kernel(*args, state.numpy(), grad_sums.double().contiguous().numpy(), grads)
+        grads = _run_backward(args, state.numpy(), grad_sums.double().contiguous().numpy())
         grads = torch.from_numpy(grads).to(means2d.dtype)
         return (grads[..., 0:2], grads[..., 2:5], grads[..., 5], grads[..., 6], grads[..., 7:10],
                 None, None, None, None, None, None, None)

@@ -221,6 +221,23 @@ def _flat_inputs(means, quats, scales, world_to_cam, intrinsics) -> list[np.ndar
     ]  # fmt: skip
 
 
+def _project_arrays(flat, width, height, near, eps2d) -> list[np.ndarray]:
+    """The forward kernel on :func:`_flat_inputs`: ``[means2d, conics, radii, depths, visible]`` arrays."""
+    batch, num, dtype = flat[0].shape[0], flat[0].shape[1], flat[0].dtype
+    outputs = [np.empty((batch, num, k), dtype=dtype) for k in (2, 3, 2)]
+    depths, visible = np.empty((batch, num), dtype=dtype), np.empty((batch, num), dtype=np.bool_)
+    _forward_kernel(*flat, float(width), float(height), float(near), float(eps2d), *outputs, depths, visible)
+    return [*outputs, depths, visible]
+
+
+def _project_backward_arrays(flat, upstream, width, height, near, eps2d) -> list[np.ndarray]:
+    """The backward kernel: float64 gradients ``[means, quats, scales]`` from the gradients of
+    ``means2d``, ``conics`` and ``depths`` (contiguous arrays of any float dtype)."""
+    outputs = [np.zeros((flat[0].shape[0], flat[0].shape[1], k)) for k in (3, 4, 3)]
+    _backward_kernel(*flat, *upstream, float(width), float(height), float(near), float(eps2d), *outputs)
+    return outputs
+
+
 class _Project(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, scales, world_to_cam, intrinsics, width, height, near, eps2d):
@@ -229,10 +246,7 @@ class _Project(torch.autograd.Function):
         ctx.size = (width, height, near, eps2d)
         batch_shape, num = means.shape[:-2], means.shape[-2]
         flat = ctx.flat = _flat_inputs(means, quats, scales, world_to_cam, intrinsics)
-        outputs = [np.empty((flat[0].shape[0], num, k), dtype=flat[0].dtype) for k in (2, 3, 2)]
-        depths = np.empty((flat[0].shape[0], num), dtype=flat[0].dtype)
-        visible = np.empty((flat[0].shape[0], num), dtype=np.bool_)
-        _forward_kernel(*flat, float(width), float(height), float(near), float(eps2d), *outputs, depths, visible)
+        *outputs, depths, visible = _project_arrays(flat, width, height, near, eps2d)
         means2d, conics, radii = (torch.from_numpy(out).reshape(*batch_shape, num, -1) for out in outputs)
         depths, visible = (torch.from_numpy(out).reshape(*batch_shape, num) for out in (depths, visible))
         ctx.mark_non_differentiable(radii, visible)
@@ -246,8 +260,7 @@ class _Project(torch.autograd.Function):
         batch_shape, num = means.shape[:-2], means.shape[-2]
         flat = ctx.flat
         upstream = [_flat(grad, grad.shape[len(batch_shape):]) for grad in (grad_means2d, grad_conics, grad_depths)]
-        outputs = [np.zeros((flat[0].shape[0], num, k)) for k in (3, 4, 3)]
-        _backward_kernel(*flat, *upstream, float(width), float(height), float(near), float(eps2d), *outputs)
+        outputs = _project_backward_arrays(flat, upstream, width, height, near, eps2d)
         grads = [torch.from_numpy(out).to(means.dtype).reshape(*batch_shape, num, -1) for out in outputs]
         return (*grads, None, None, None, None, None, None)
 

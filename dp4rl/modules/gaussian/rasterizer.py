@@ -13,7 +13,9 @@ with ``G x H x W``:
 3. Composite front to back into the per-pixel sums ``sum w_i c_i``, ``sum w_i z_i`` and ``sum w_i``:
 
    - ``"numba"`` (:mod:`~dp4rl.modules.gaussian.numba_compositing`): compiled forward and backward
-     loops behind one ``torch.autograd.Function``, CPU only.
+     loops, CPU only. Where the cameras need no gradient (always in training) the three steps and the
+     output assembly run as one ``torch.autograd.Function`` on NumPy views
+     (:mod:`~dp4rl.modules.gaussian.numba_render`); a camera that needs one takes steps 1-2 in torch.
    - ``"torch"``: enumerate the pairs and sort them by (pixel, depth); then, with gradient,
      transmittance from a segmented exclusive cumulative sum of ``log(1 - alpha)`` (in float64: a
      float32 prefix sum over millions of pairs loses several percent of ``T``) and one ``index_add``
@@ -200,10 +202,16 @@ class GaussianRasterizer(nn.Module):
         """The numba or torch renderer over a flat batch ``[B, G]`` (see the module docstring)."""
         if backend == "numba" and not (world_to_cam.requires_grad or k.requires_grad):
             # Imported on first use: numba costs ~0.5 s to import, and CUDA-only runs never need it.
-            from dp4rl.modules.gaussian.numba_projection import project
-        else:
-            project = project_gaussians
-        proj = project(
+            from dp4rl.modules.gaussian.numba_render import render
+
+            opacities = gaussians.opacities[..., 0]
+            return render(
+                gaussians.means, gaussians.quats, gaussians.scales, opacities, gaussians.colors, world_to_cam, k,
+                background, _sigma_limit(opacities.to(gaussians.means.dtype), self.alpha_min), width=self.width,
+                height=self.height, near=self.near, eps2d=self.eps2d, alpha_max=self.alpha_max,
+                expected_depth=self.depth_mode == "expected", eps=self.eps,
+            )  # fmt: skip
+        proj = project_gaussians(
             gaussians.means,
             gaussians.quats,
             gaussians.scales,
