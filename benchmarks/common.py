@@ -85,6 +85,30 @@ def time_interleaved(
     return {name: Timing(statistics.median(cpu[name]), statistics.median(wall[name])) for name in variants}
 
 
+def with_setting(module: object, name: str, value: object, fn: Callable[[], object]) -> Callable[[], None]:
+    """``fn`` run with ``module.name`` set to ``value``, restored after each call: a variant that differs
+    from the code as it is by one module constant (a size bound, a threshold), for :func:`time_interleaved`.
+
+    Examples:
+        >>> import types
+        >>> module = types.SimpleNamespace(LIMIT=3)
+        >>> seen = []
+        >>> with_setting(module, "LIMIT", 0, lambda: seen.append(module.LIMIT))()
+        >>> seen, module.LIMIT
+        ([0], 3)
+    """
+
+    def run() -> None:
+        saved = getattr(module, name)
+        setattr(module, name, value)
+        try:
+            fn()
+        finally:
+            setattr(module, name, saved)
+
+    return run
+
+
 class Stopwatch:
     """CPU and wall time of the named parts of a procedure run in rounds; medians over the rounds.
 

@@ -17,7 +17,7 @@ import argparse
 
 import torch
 import torch.nn.functional as F
-from common import load_average, print_table, time_interleaved
+from common import load_average, print_table, time_interleaved, with_setting
 from voxel_stem import grids
 
 import dp4rl.modules.encoders.group_norm as group_norm_module
@@ -72,19 +72,14 @@ def layer_rows(repeats: int) -> list[tuple]:
 def unet_rows(repeats: int) -> list[tuple]:
     grid = grids(0.02)
     encoder = GlobalVoxelEncoder(voxel_resolution=16, volume_channels=16)
-    threshold = group_norm_module._MIN_VALUES
 
-    def update(min_values: int):
-        def run() -> None:
-            group_norm_module._MIN_VALUES = min_values
-            volume = encoder._unet(grid, None)
-            volume.square().mean().backward()
-
-        return run
+    def update() -> None:
+        volume = encoder._unet(grid, None)
+        volume.square().mean().backward()
 
     # torch's ops everywhere: no volume is that large.
-    t = time_interleaved({"as is": update(threshold), "torch's ops": update(2**62)}, repeats=repeats)
-    group_norm_module._MIN_VALUES = threshold
+    torch_ops_only = with_setting(group_norm_module, "_MIN_VALUES", 2**62, update)
+    t = time_interleaved({"as is": update, "torch's ops": torch_ops_only}, repeats=repeats)
     return [(name, f"{timing.cpu_ms:.2f} / {timing.wall_ms:.2f}") for name, timing in t.items()]
 
 

@@ -17,7 +17,7 @@ import argparse
 
 import torch
 import torch.nn.functional as F
-from common import load_average, print_table, time_interleaved
+from common import load_average, print_table, time_interleaved, with_setting
 from voxel_stem import grids
 
 from dp4rl.modules.encoders import GlobalVoxelEncoder, voxel_conv
@@ -68,20 +68,13 @@ def layer_rows(batch: int, side: int, repeats: int) -> list[tuple]:
 def unet_rows(repeats: int) -> list[tuple]:
     grid = grids(0.02)
     encoder = GlobalVoxelEncoder(voxel_resolution=16, volume_channels=16)
-    bound = voxel_conv.WEIGHT_GRAD_AS_CONV_MAX_VOXELS
 
-    def update(max_voxels: int):
-        def run() -> None:
-            voxel_conv.WEIGHT_GRAD_AS_CONV_MAX_VOXELS = max_voxels
-            try:
-                encoder.zero_grad(set_to_none=True)
-                encoder._unet(grid, None).square().mean().backward()
-            finally:
-                voxel_conv.WEIGHT_GRAD_AS_CONV_MAX_VOXELS = bound
+    def update() -> None:
+        encoder.zero_grad(set_to_none=True)
+        encoder._unet(grid, None).square().mean().backward()
 
-        return run
-
-    t = time_interleaved({"as is": update(bound), "oneDNN's everywhere": update(0)}, repeats=repeats)
+    onednn = with_setting(voxel_conv, "WEIGHT_GRAD_AS_CONV_MAX_VOXELS", 0, update)
+    t = time_interleaved({"as is": update, "oneDNN's everywhere": onednn}, repeats=repeats)
     return [(name, f"{timing.cpu_ms:.2f} / {timing.wall_ms:.2f}") for name, timing in t.items()]
 
 

@@ -17,7 +17,7 @@ import argparse
 import math
 
 import torch
-from common import load_average, print_table, time_interleaved
+from common import load_average, print_table, time_interleaved, with_setting
 
 import dp4rl.modules.encoders.voxel as voxel_module
 from dp4rl.geometry import voxelize
@@ -46,19 +46,13 @@ def occupancy(grid: torch.Tensor) -> float:
 def both_ways(encoder: GlobalVoxelEncoder, loss) -> dict:
     """One forward+backward of ``loss()`` (a scalar of the encoder's output), with the scatter stem and dense."""
 
-    def step(threshold: float):
-        def run() -> None:
-            saved = voxel_module._SCATTER_MAX_OCCUPANCY
-            voxel_module._SCATTER_MAX_OCCUPANCY = threshold  # 1: scatter at any occupancy; -1: always dense
-            try:
-                encoder.zero_grad(set_to_none=True)
-                loss().backward()
-            finally:
-                voxel_module._SCATTER_MAX_OCCUPANCY = saved
+    def step() -> None:
+        encoder.zero_grad(set_to_none=True)
+        loss().backward()
 
-        return run
-
-    return {"scatter": step(1.0), "dense": step(-1.0)}
+    # 1: scatter at any occupancy; -1: always dense.
+    return {name: with_setting(voxel_module, "_SCATTER_MAX_OCCUPANCY", bound, step)
+            for name, bound in (("scatter", 1.0), ("dense", -1.0))}
 
 
 def main() -> None:

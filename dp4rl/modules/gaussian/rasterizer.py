@@ -4,8 +4,8 @@ Rendering works on sparse (Gaussian, pixel) pairs, so its cost grows with the nu
 with ``G x H x W``:
 
 1. EWA-project every Gaussian: :func:`~dp4rl.modules.gaussian.projection.project_gaussians` (torch
-   autograd), or for ``"numba"`` the same projection compiled forward and backward
-   (:func:`~dp4rl.modules.gaussian.numba_projection.project`).
+   autograd), or for ``"numba"`` the same projection compiled forward and backward (the kernels of
+   :func:`~dp4rl.modules.gaussian.numba_projection.project`).
 2. Without gradient, per Gaussian: the largest ``sigma = d^T conic d / 2`` it draws
    (:func:`_sigma_limit`), then its pixel box and depth rank (:func:`_footprints`, or for
    ``"numba"`` the same rule compiled, ``numba_compositing.footprints``, which gives the same values
